@@ -1,0 +1,11 @@
+"""a4wd_jax: a JAX-native trainer for an active four-wheel-drive racecar.
+
+Layers (imports point downward only):
+
+* physics: :mod:`a4wd_jax.tire`, :mod:`a4wd_jax.powertrain`, :mod:`a4wd_jax.dynamics`,
+  :mod:`a4wd_jax.cars` (pure JAX, no learning imports);
+* geometry: :mod:`a4wd_jax.track`, :mod:`a4wd_jax.lidar`;
+* environment, learning and analysis build on those.
+"""
+
+__version__ = "0.1.0"
