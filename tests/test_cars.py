@@ -1,0 +1,177 @@
+"""The two cars' parameters: figures from car7-trb1.xml and what TORCS derives."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from a4wd_jax import cars, dynamics, powertrain
+from tests.conftest import shared_file
+
+# GfParmGetNum's unit conversions for the units car7-trb1 uses.
+_UNITS = {
+    None: 1.0,
+    "m": 1.0,
+    "kg": 1.0,
+    "kg.m2": 1.0,
+    "N.m": 1.0,
+    "s": 1.0,
+    "l": 1.0,
+    "in": 0.0254,
+    "mm": 1e-3,
+    "cm2": 1e-4,
+    "m2": 1.0,
+    "deg": math.pi / 180.0,
+    "deg/s": math.pi / 180.0,
+    "kPa": 1e3,
+    "rpm": 1.0,  # kept in rpm in CAR7
+    "%": 0.01,
+}
+
+
+def _read_car_xml():
+    root = ET.parse(shared_file("torcs", "car7-trb1.xml")).getroot()
+
+    def num(*path):
+        node = root
+        for name in path[:-1]:
+            node = node.find(f"section[@name='{name}']")
+        att = node.find(f"attnum[@name='{path[-1]}']")
+        return float(att.get("val")) * _UNITS[att.get("unit")]
+
+    return num, root
+
+
+def test_car7_figures_match_the_torcs_file():
+    num, root = _read_car_xml()
+    c = cars.CAR7
+    assert c["mass"] == num("Car", "mass")
+    assert c["gc_height"] == num("Car", "GC height")
+    assert c["front_rear_weight"] == num("Car", "front-rear weight repartition")
+    assert c["mass_repartition"] == num("Car", "mass repartition coefficient")
+    assert c["body_length"] == num("Car", "body length")
+    assert c["body_width"] == num("Car", "body width")
+    assert c["front_axle_x"] == num("Front Axle", "xpos")
+    assert c["rear_axle_x"] == num("Rear Axle", "xpos")
+    assert c["roll_center_height"] == num("Front Axle", "roll center height")
+    for i, side in enumerate(("Front", "Rear")):
+        wheel = f"{side} Left Wheel"
+        assert c["wheel_y"][i] == pytest.approx(num(wheel, "ypos"))
+        assert c["rim_diameter"][i] == pytest.approx(num(wheel, "rim diameter"))
+        assert c["tire_width"][i] == pytest.approx(num(wheel, "tire width"))
+        assert c["tire_aspect"][i] == num(wheel, "tire height-width ratio")
+        assert c["wheel_inertia"][i] == num(wheel, "inertia")
+        assert c["ride_height"][i] == pytest.approx(num(wheel, "ride height"))
+        assert c["camber"][i] == pytest.approx(num(wheel, "camber"))
+        assert c["stiffness"] == num(wheel, "stiffness")
+        assert c["dynamic_friction"] == pytest.approx(num(wheel, "dynamic friction"))
+        assert c["mu"] == num(wheel, "mu")
+        brake = f"{side} Left Brake"
+        assert c["disk_diameter"][i] == pytest.approx(num(brake, "disk diameter"))
+        assert c["piston_area"][i] == pytest.approx(num(brake, "piston area"))
+        assert c["pad_mu"][i] == num(brake, "mu")
+        assert c["brake_inertia"][i] == num(brake, "inertia")
+        assert c["axle_inertia"][i] == num(f"{side} Axle", "inertia")
+        assert c["wing_area"][i] == num(f"{side} Wing", "area")
+        assert c["wing_angle"][i] == pytest.approx(num(f"{side} Wing", "angle"))
+        clift = "front Clift" if side == "Front" else "rear Clift"
+        assert c["clift"][i] == num("Aerodynamics", clift)
+    assert c["cx"] == num("Aerodynamics", "Cx")
+    assert c["front_area"] == num("Aerodynamics", "front area")
+    assert c["steer_lock"] == pytest.approx(num("Steer", "steer lock"))
+    assert c["steer_speed"] == pytest.approx(num("Steer", "max steer speed"))
+    assert c["brake_repartition"] == num("Brake System", "front-rear brake repartition")
+    assert c["brake_pressure"] == pytest.approx(num("Brake System", "max pressure"))
+    assert c["tickover_rpm"] == num("Engine", "tickover")
+    assert c["limiter_rpm"] == num("Engine", "revs limiter")
+    assert c["revs_max_rpm"] == num("Engine", "revs maxi")
+    points = root.find("section[@name='Engine']/section[@name='data points']")
+    table = [
+        (
+            float(p.find("attnum[@name='rpm']").get("val")),
+            float(p.find("attnum[@name='Tq']").get("val")),
+        )
+        for p in points
+    ]
+    assert list(c["engine_rpm"]) == [r for r, _ in table]
+    assert list(c["engine_torque"]) == [t for _, t in table]
+    gears = root.find("section[@name='Gearbox']/section[@name='gears']")
+    for k in range(6):
+        g = gears.find(f"section[@name='{k + 1}']")
+        assert c["gear_ratios"][k] == float(g.find("attnum[@name='ratio']").get("val"))
+        assert c["gear_inertia"][k] == float(
+            g.find("attnum[@name='inertia']").get("val")
+        )
+        eff = float(g.find("attnum[@name='efficiency']").get("val"))
+        assert c["gear_efficiency"][k] == eff
+    assert c["shift_time"] == num("Gearbox", "shift time")
+    assert c["final_drive"] == num("Rear Differential", "ratio")
+    assert c["lsd_slip_bias"] == num("Rear Differential", "max slip bias")
+    assert c["lsd_locking_torque"] == num("Rear Differential", "locking input torque")
+    assert c["lsd_locking_brake_torque"] == num(
+        "Rear Differential", "locking brake input torque"
+    )
+
+
+def test_derived_chassis_figures():
+    geo = cars.geometry()
+    # x_cg = 0.495 * 1.16 + 0.505 * (-1.44) = -0.1530; a = 1.313, b = 1.287 (SPEC §3).
+    assert geo["a"] == pytest.approx(1.313, abs=1e-3)
+    assert geo["b"] == pytest.approx(1.287, abs=1e-3)
+    # I_z = 1150 (1.94^2 + 0.25 * 4.39^2) / 12 = 1150 * (3.7636 + 4.8180) / 12 = 822.4.
+    assert geo["yaw_inertia"] == pytest.approx(822.4, abs=0.1)
+    # R = 0.2286 + 0.255 * 0.40 = 0.3306 front, 0.2286 + 0.330 * 0.30 = 0.3276 rear.
+    np.testing.assert_allclose(geo["wheel_radius"], [0.3306] * 2 + [0.3276] * 2)
+    # 1.22 + 0.1241 + 0.0056 / 2 = 1.3469 front; 1.22 + 0.0714 + 0.008 / 2 = 1.2954.
+    np.testing.assert_allclose(geo["wheel_inertia"], [1.3469] * 2 + [1.2954] * 2)
+
+
+def test_static_loads_sum_to_weight_with_front_share():
+    params = cars.active_4wd()
+    load = np.asarray(params.static_load, dtype=float)
+    assert load.sum() == pytest.approx(1150.0 * 9.80665, rel=1e-6)
+    assert load[:2].sum() / load.sum() == pytest.approx(0.495, abs=1e-6)
+    # The dynamics' own loads at rest are the static loads.
+    at_rest = dynamics.wheel_loads(params, 0.0, 0.0, 0.0)
+    np.testing.assert_allclose(at_rest, load, rtol=1e-6)
+
+
+def test_brakes_and_aero():
+    # T = d/2 A mu p rep: 0.19 * 0.005 * 0.38 * 3e7 * 0.54 = 5848.2 N m front,
+    # 0.165 * 0.0025 * 0.38 * 3e7 * 0.46 = 2163.15 N m rear.
+    np.testing.assert_allclose(cars.brake_torques(), [5848.2] * 2 + [2163.15] * 2)
+    aero = cars.aerodynamics()
+    # SCx2 = 0.645 * 0.34 * 1.89 = 0.41447 kg/m.
+    assert aero["scx2"] == pytest.approx(0.41447, abs=1e-5)
+    # g_e = 2 exp(-3 * 0.54^4) = 2 exp(-0.25508) = 1.54969; front 0.7 g_e + 4.92 * 0.4
+    # sin 1 deg = 1.08478 + 0.03434 = 1.11912, rear 1.08478 + 4.92 * 0.72 sin 9 deg
+    # = 1.08478 + 0.55414 = 1.63892 N s^2/m^2 (SPEC: ~1.1 and ~1.6).
+    assert aero["ground_effect"] == pytest.approx(1.54969, abs=1e-5)
+    np.testing.assert_allclose(aero["downforce"], [1.11912, 1.63892], atol=1e-4)
+    # Total drag: 0.41447 + 1.23 (0.4 sin 1 deg + 0.72 sin 9 deg) = 0.56161 kg/m.
+    assert aero["drag"] == pytest.approx(0.56161, abs=1e-4)
+
+
+def test_engine_and_motor_figures():
+    peaks = cars.engine_peaks()
+    assert peaks["peak_torque"] == 517.0 and peaks["peak_torque_rpm"] == 5000.0
+    # 453 N m * 8000 rpm * 2 pi / 60 = 379.50 kW, at 8000 rpm (TORCS_PHYSICS.md §9).
+    assert peaks["peak_power"] == pytest.approx(379504.4, rel=1e-6)
+    assert peaks["peak_power_rpm"] == pytest.approx(8000.0, abs=1.0)
+    motors = cars.active_4wd().powertrain
+    assert isinstance(motors, powertrain.WheelMotors)
+    # 517 * 3.5 * 3.25 / 4 = 5880.875 / 4 = 1470.22 N m; 379.5 / 4 = 94.88 kW per motor.
+    np.testing.assert_allclose(motors.peak_torque, 1470.21875, rtol=1e-6)
+    np.testing.assert_allclose(motors.peak_power, 94876.1, rtol=1e-6)
+
+
+def test_make_rejects_bad_input():
+    with pytest.raises(ValueError, match="unknown car 'hybrid'"):
+        cars.make("hybrid")
+    with pytest.raises(ValueError, match="skid_factor"):
+        cars.make("active", skid_factor=-1.0)
+    assert dynamics.action_size(cars.make("active")) == 5
+    assert dynamics.action_size(cars.make("passive")) == 2
