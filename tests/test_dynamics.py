@@ -384,9 +384,8 @@ def test_vmap_equals_loop(name):
         for i in range(4):
             state = dynamics.init_state(params, speed=speeds[i])
             final, info = single(params, state, controls[i])
-            _assert_trees_close(
-                (final, info), jax.tree_util.tree_map(lambda x: x[i], (final_b, info_b))
-            )
+            row = jax.tree_util.tree_map(lambda x, i=i: x[i], (final_b, info_b))
+            _assert_trees_close((final, info), row)
 
 
 def test_gradient_of_speed_matches_finite_difference_float64():

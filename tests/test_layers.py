@@ -46,8 +46,9 @@ def test_low_layers_import_nothing_above_them(module):
     for name in _imports(path):
         top = name.split(".")[0]
         assert top not in FORBIDDEN, f"{module} imports {name}"
-        if top == "a4wd_jax":
-            assert name.split(".")[1] not in HIGHER, f"{module} imports {name}"
+        parts = name.split(".")
+        if top == "a4wd_jax" and len(parts) > 1:
+            assert parts[1] not in HIGHER, f"{module} imports {name}"
 
 
 def test_importing_physics_loads_no_learning_library():
