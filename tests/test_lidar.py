@@ -1,0 +1,116 @@
+"""The 17-ray lidar: analytic cases and a brute force over all edge segments."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from a4wd_jax import lidar as li
+from a4wd_jax import track as tk
+
+SCAN = jax.jit(jax.vmap(li.scan_checked, in_axes=(None, 0, 0, 0, 0)))
+
+
+def brute(trk, x, y, yaw):
+    """First crossing of each ray with ALL edge segments, float64."""
+    xl, yl, xr, yr = (np.asarray(a, np.float64) for a in tk.edges(trk))
+    a = np.concatenate([np.stack([xl, yl], 1), np.stack([xr, yr], 1)])
+    b = np.concatenate([np.roll(a[: len(xl)], -1, 0), np.roll(a[len(xl) :], -1, 0)])
+    e, w = b - a, a - np.array([x, y])
+    out = []
+    for ang in yaw + li.RAY_ANGLES:
+        r = np.array([math.cos(ang), math.sin(ang)])
+        den = r[0] * e[:, 1] - r[1] * e[:, 0]
+        with np.errstate(all="ignore"):
+            t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+            lam = (w[:, 0] * r[1] - w[:, 1] * r[0]) / den
+        ok = (np.abs(den) > 1e-12) & (t >= 0) & (lam >= 0) & (lam <= 1)
+        out.append(min(t[ok].min() if ok.any() else 300.0, 300.0))
+    return np.array(out)
+
+
+def test_ray_layout():
+    assert li.RAY_ANGLES.shape == (17,)
+    np.testing.assert_allclose(np.degrees(np.diff(li.RAY_ANGLES)), 11.25)
+    assert li.RAY_ANGLES[0] == -math.pi / 2 and li.RAY_ANGLES[8] == 0.0
+
+
+def test_analytic_straight_and_circle():
+    # Straight: the first straight of a long stadium, along +x, edges at y = +-6.
+    trk = tk.stadium(600.0, 60.0)
+    x = jnp.array([100.0, 100.0, 100.0])
+    y = jnp.array([0.0, 2.0, -7.0])  # centre, left of centre, off the road right
+    yaw = jnp.zeros(3)
+    dist, ok = SCAN(trk, x, y, yaw, x)
+    dist, ok = np.asarray(dist), np.asarray(ok)
+    assert ok.all()
+    a = li.RAY_ANGLES
+    side = np.abs(np.sin(a)) > 1e-6
+    # From the centre: 6 / |sin| to the edge on the ray's side, capped at 300.
+    want = np.where(side, np.minimum(6.0 / np.maximum(np.abs(np.sin(a)), 1e-9), 300), 0)
+    ahead = ~side  # the straight-ahead ray runs to the bend 500 m away: capped
+    np.testing.assert_allclose(dist[0][side], want[side], atol=2e-3)
+    assert dist[0][ahead] == 300.0
+    # 2 m left of centre: left rays 4 / sin, right rays 8 / |sin|.
+    sin = np.where(side, np.sin(a), 1.0)
+    want1 = np.where(a > 0, 4.0 / sin, -8.0 / sin)
+    np.testing.assert_allclose(dist[1][side], np.minimum(want1, 300)[side], atol=2e-3)
+    # Off the road 1 m right of the right edge: left rays enter at 1 / sin.
+    left = a > 1e-6
+    np.testing.assert_allclose(dist[2][left], 1.0 / np.sin(a[left]), atol=2e-3)
+    assert np.all(dist[2][a < -1e-6] == 300.0)
+
+    # Circle R = 100 (centre (0, 100)), car on the centre line at the origin facing
+    # +x: the straight-ahead ray hits the outer edge (R + 6) at sqrt(106^2 - 100^2).
+    trk = tk.circle(100.0, spacing=0.5)
+    dist, ok = SCAN(trk, jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), jnp.zeros(1))
+    dist = np.asarray(dist)[0]
+    assert np.asarray(ok).all()
+    # The polylines' chords sit inside the arcs by R (1 - cos(dphi / 2)) < 1 mm.
+    assert abs(dist[8] - math.sqrt(106.0**2 - 100.0**2)) < 0.02
+    # The left ray (+90 deg) points at the centre: inner edge at 6 m.
+    assert abs(dist[16] - 6.0) < 1e-3
+    # The right ray points away from the centre: outer edge at 6 m.
+    assert abs(dist[0] - 6.0) < 1e-3
+
+
+def test_matches_brute_force_on_brondehach():
+    trk = tk.load("brondehach")
+    rng = np.random.default_rng(3)
+    n = 160
+    s0 = rng.uniform(0.0, float(trk.length), n)
+    s0[:20] = rng.uniform(-15.0, 15.0, 20) % float(trk.length)  # start line
+    d0 = rng.uniform(-6.5, 6.5, n)  # on the road
+    h = np.asarray(tk.interp(trk, trk.heading, s0 - 0.5))
+    x = np.asarray(tk.interp(trk, trk.x, s0)) - np.sin(h) * d0
+    y = np.asarray(tk.interp(trk, trk.y, s0)) + np.cos(h) * d0
+    yaw = h + rng.normal(0.0, 0.6, n)
+    yaw[-10:] += math.pi  # some cars facing backwards
+    s, _, _ = jax.vmap(tk.project, in_axes=(None, 0, 0, 0))(trk, x, y, s0)
+    dist, ok = SCAN(trk, x, y, yaw, s)
+    dist = np.asarray(dist)
+    assert np.asarray(ok).mean() > 0.999
+    want = np.stack([brute(trk, x[i], y[i], yaw[i]) for i in range(n)])
+    assert np.abs(dist - want).max() < 0.05
+    assert np.all((dist >= 0.0) & (dist <= 300.0))
+
+
+def test_off_road_entry_near_the_road():
+    # Just off the road (|track_pos| up to 1.2), rays that cross the nearby road.
+    trk = tk.load("brondehach")
+    rng = np.random.default_rng(4)
+    n = 60
+    s0 = rng.uniform(0.0, float(trk.length), n)
+    d0 = rng.choice([-1.0, 1.0], n) * rng.uniform(6.6, 7.8, n)
+    h = np.asarray(tk.interp(trk, trk.heading, s0 - 0.5))
+    x = np.asarray(tk.interp(trk, trk.x, s0)) - np.sin(h) * d0
+    y = np.asarray(tk.interp(trk, trk.y, s0)) + np.cos(h) * d0
+    # Face the road: the rays on the road side enter it.
+    yaw = h - np.sign(d0) * math.pi / 2 + rng.normal(0.0, 0.3, n)
+    dist, ok = SCAN(trk, x, y, yaw, s0)
+    dist = np.asarray(dist)
+    for i in range(n):
+        want = brute(trk, x[i], y[i], yaw[i])
+        centre = slice(4, 13)  # rays within 45 deg of the road's normal
+        np.testing.assert_allclose(dist[i, centre], want[centre], atol=0.05)
