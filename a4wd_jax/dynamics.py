@@ -19,7 +19,7 @@ FL, FR, RL, RR.
 Integration:
 
 * wheel spin is linearly implicit: the tyre's longitudinal force is linearised in the
-  wheel speed (its derivative taken with ``jax.jvp``), and the brake acts as Coulomb
+  wheel speed (with its secant stiffness ``F(s) / s``), and the brake acts as Coulomb
   friction solved exactly inside the same implicit step (a soft threshold), so brakes
   stop a wheel and hold it locked but never spin it backwards. Explicit Euler at 2 ms
   is unstable below ~11 m/s (SPEC §3);
@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from a4wd_jax import powertrain as pt
 from a4wd_jax.pytree import pytree_dataclass
-from a4wd_jax.tire import TireParams, combined_forces
+from a4wd_jax.tire import TireParams, force_per_slip
 
 DT = 0.002  # [s] physics step (TORCS RCM_MAX_DT_SIMU)
 G = 9.80665  # [m/s^2] TORCS's gravity
@@ -301,12 +301,11 @@ def step(
     inv_den = jax.lax.rsqrt(v_t * v_t + v_reg2)
     sigma_y = v_n * jax.lax.rsqrt(v_t * v_t + v_n * v_n + v_reg2)
 
-    def tyre(omega):
-        kappa = (omega * R - v_t) * inv_den
-        return combined_forces(kappa, sigma_y, F_z, surface.friction, params.tire)
-
     omega = state.wheel_omega
-    (F_t, F_n), (dFt_domega, _) = jax.jvp(tyre, (omega,), (jnp.ones_like(omega),))
+    kappa = (omega * R - v_t) * inv_den
+    per_slip = force_per_slip(kappa, sigma_y, F_z, surface.friction, params.tire)
+    F_t = per_slip * kappa
+    F_n = -per_slip * sigma_y
 
     drive, brake, inertia, drive_state, drive_info, slip_limit = _drive(
         params, state, controls, dt
@@ -314,9 +313,11 @@ def step(
 
     # Linearly implicit wheel spin with Coulomb brake:
     #   (I + dt R k) w' = I w + dt (T_d - R F_t(w) + R k w) - dt T_b sign(w')
-    # solved exactly by a soft threshold; k = dF_t/dw >= 0 (the falling branch of
-    # the tyre curve is left explicit: it is physically unstable anyway).
-    k = jnp.maximum(dFt_domega, 0.0)
+    # solved exactly by a soft threshold. k is the tyre's secant stiffness in the wheel
+    # speed, (F / s) R / v: positive, at least the tangent stiffness where the tyre
+    # curve rises, and costing nothing extra. Any k > 0 leaves the equilibria exact
+    # (T_d - T_b = R F_t), so it only sets how the spin transient is damped.
+    k = per_slip * R * inv_den
     lhs = inertia + dt * R * k
     z = inertia * omega + dt * (drive - R * F_t + R * k * omega)
     omega_new = jnp.sign(z) * jnp.maximum(jnp.abs(z) - dt * brake, 0.0) / lhs
@@ -342,7 +343,11 @@ def step(
     vy1 = vy + dt * ay
     cos_y, sin_y = jnp.cos(state.yaw), jnp.sin(state.yaw)
     turn = r_new * dt
-    cos_t, sin_t = jnp.cos(turn), jnp.sin(turn)
+    # |turn| < 0.02 rad for any yaw rate a car reaches: the 4th-order series is exact
+    # in float32 and saves two transcendentals per step.
+    turn2 = turn * turn
+    cos_t = 1.0 - turn2 * (0.5 - turn2 / 24.0)
+    sin_t = turn * (1.0 - turn2 / 6.0)
     yaw = state.yaw + turn
     yaw = jnp.where(yaw >= jnp.pi, yaw - 2 * jnp.pi, yaw)
     yaw = jnp.where(yaw < -jnp.pi, yaw + 2 * jnp.pi, yaw)

@@ -113,6 +113,33 @@ def force_magnitude(
     )
 
 
+def force_per_slip(
+    kappa: jax.Array,
+    sigma_y: jax.Array,
+    F_z: jax.Array,
+    surface_friction: jax.Array,
+    params: TireParams,
+) -> jax.Array:
+    """``F(s) / s``: the secant stiffness of the combined force, in N per unit slip.
+
+    The forces are ``F_t = P kappa`` and ``F_n = -P sigma_y`` (see
+    :func:`combined_forces`); ``P`` is finite at zero slip (``B C F_max`` there) and is
+    never below the tangent stiffness on the concave rising branch.
+
+    Args:
+      kappa: [..., 4] longitudinal slip, positive when driving.
+      sigma_y: [..., 4] lateral slip ``sin(alpha)``.
+      F_z: [..., 4] N, normal load (>= 0).
+      surface_friction: [..., 4] friction factor of the surface.
+      params: tyre parameters.
+
+    Returns:
+      [..., 4] N.
+    """
+    s = jnp.sqrt(kappa * kappa + sigma_y * sigma_y + _SLIP_EPS2)
+    return force_magnitude(s, F_z, surface_friction, params) / s
+
+
 def combined_forces(
     kappa: jax.Array,
     sigma_y: jax.Array,
@@ -135,6 +162,5 @@ def combined_forces(
       across it (left positive). ``sqrt(F_t^2 + F_n^2) = F(s)``: the force lies on the
       friction circle's slip direction and never outside it.
     """
-    s = jnp.sqrt(kappa * kappa + sigma_y * sigma_y + _SLIP_EPS2)
-    per_slip = force_magnitude(s, F_z, surface_friction, params) / s
+    per_slip = force_per_slip(kappa, sigma_y, F_z, surface_friction, params)
     return per_slip * kappa, -per_slip * sigma_y
