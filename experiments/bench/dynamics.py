@@ -40,6 +40,18 @@ def make_runner(params, n_cars: int, n_steps: int):
     return run, state
 
 
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo, or what platform knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200)
@@ -47,7 +59,7 @@ def main() -> None:
     parser.add_argument("--cars", type=int, nargs="+", default=[1, 256, 2048, 8192])
     args = parser.parse_args()
     print(
-        f"machine: {platform.processor() or platform.machine()}, "
+        f"machine: {cpu_name()}, "
         f"{os.cpu_count()} CPUs, jax {jax.__version__} on {jax.devices()[0].platform}"
     )
     for name in ("active", "passive"):
