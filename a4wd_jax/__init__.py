@@ -9,3 +9,12 @@ Layers (imports point downward only):
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # Lazy, so that importing the physics modules (a4wd_jax.cars, ...) loads no brax.
+    if name == "make_env":
+        from a4wd_jax.env import make_env
+
+        return make_env
+    raise AttributeError(f"module 'a4wd_jax' has no attribute {name!r}")

@@ -1,0 +1,726 @@
+"""The racing environment: observation, reward (paper Eq. 1-3), terminations, brax `Env`.
+
+One environment (one car on one track); batch it with ``jax.vmap`` or the wrappers of
+:mod:`a4wd_jax.wrappers`. Sources: Bári & Palkovics (2025), Table "Observation vector
+elements", Eq. 1-3 and Table "Parameters for the reward function"; SPEC §1 and §4.
+
+One agent step (0.05 s) is a ``lax.scan`` of ``substeps`` = 25 physics steps of
+:data:`a4wd_jax.dynamics.DT` = 2 ms with the action held, then one Frenet projection of
+the CG, one lidar scan, the observation, the reward and the terminations.
+
+Frames and signs (SPEC §4.2): x forward, y left, z up; yaw and ``angle`` counter-
+clockwise positive; ``angle = wrap(yaw - centre-line heading)``, positive when the car
+points left of the track direction; ``d`` is the CG's lateral offset from the centre
+line, + left; ``track_pos = d / half width`` (+1 left road edge, -1 right road edge);
+``ax``, ``ay`` are the specific force in the car frame averaged over the 25 physics
+steps (an accelerometer; ``ay > 0`` in a steady left turn).
+
+Readings of the paper's ambiguities (also in README "Environment"):
+
+* Eq. 2 is charged on the raw action received (|a| capped at 1e3 inside it); the car
+  is driven by ``clip(a, -1, 1)``; NaN/inf action entries count as 0 (both for Eq. 2
+  and for driving) and are counted in ``metrics["nonfinite_actions"]``. Taken
+  literally Eq. 2 is smallest at |a| = 3 (0 there, 0.04 at 0, 0.0178 at 1).
+* "angle < 0" (turning back) is read as ``cos(angle) < 0``: the car points backwards.
+* "speed < 0" (progress backwards) is read as the speed along the track
+  ``ds/dt = (vx cos(angle) - vy sin(angle)) / (1 - curvature d)`` below
+  ``backwards_speed`` = -0.1 m/s, evaluated at the end of the agent step.
+* damage: a corner of the car's body (a ``body_length`` x ``body_width`` = 4.39 x 1.94 m
+  rectangle centred on the CG) lies beyond a barrier face (lateral offset larger than
+  ``barrier_left`` or smaller than ``-barrier_right`` at the CG's arc length).
+* low progress: more than ``low_progress_steps`` agent steps taken and the episode's
+  reward so far (progress minus action penalty, this step included) below 0.
+* when several terminations hold, one is reported (the 0/1 ``term_*`` flags are
+  exclusive) and its reward paid, in the priority finish, damage, off track, turning
+  back, backwards, low progress. A non-finite physics state overrides them all: the
+  car state is replaced by the previous (finite) one, progress and termination reward
+  are 0 and ``term_non_finite`` is set.
+* the surface under each wheel is chosen once per agent step (road, border or side
+  zone of the side the wheel is on, from the CG's ``d`` plus the wheel's lateral
+  offset in the track frame, at the CG's arc length) and held for the 25 substeps.
+* episode distance is the sum of Eq. 1's progress (so it counts from the episode's
+  start and is negative when reversing over the start line); it enters the
+  observation divided by the track length (``obs_distance_scale="track_length"``).
+* the lap time is interpolated inside the finishing agent step: the CG's positions at
+  the 25 substeps, projected on the centre-line tangent at the step's start, give the
+  progress of each substep up to a common factor, which the exact end-of-step
+  projection fixes; the crossing is then linear between two substeps.
+
+For brax's own trainer use ``episode_length=3000`` (150 s / 0.05 s, a lap takes longer
+than brax's default 1000 steps). brax's ``EpisodeWrapper`` recomputes
+``info["truncation"]`` from its own step counter and zeroes it where the env reports
+``done``, so hand the time limit to brax and give the env none:
+``make_env(time_limit=math.inf)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from a4wd_jax import cars, dynamics, lidar
+from a4wd_jax import track as trk
+from a4wd_jax.pytree import pytree_dataclass
+
+OBSERVATION_SIZE = 28
+# Observation scales (divide by), paper Table "Observation vector elements".
+LIDAR_SCALE = 300.0  # [m]
+WHEEL_SPEED_SCALE = 80.0  # [m/s]
+ANGLE_SCALE = math.pi  # [rad]
+VELOCITY_SCALE = 300.0  # [m/s]
+YAW_RATE_SCALE = math.pi  # [rad/s]
+ACCEL_SCALE = 100.0  # [m/s^2]
+
+TERMINATIONS = (
+    "finish",
+    "damage",
+    "off_track",
+    "turned_back",
+    "backwards",
+    "low_progress",
+)  # in priority order
+METRICS = (
+    "reward_progress",
+    "reward_termination",
+    "reward_action",
+    *(f"term_{name}" for name in TERMINATIONS),
+    "term_non_finite",
+    "nonfinite_actions",
+)
+_STARTS = ("standing", "random")
+_DISTANCE_SCALES = ("track_length", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Everything about the environment that is not the car or the track (hashable)."""
+
+    finish_distance: float = 3900.0  # [m] episode distance of the finish (paper)
+    time_limit: float = 150.0  # [s] truncation (not termination); inf = none
+    p_sc: float = 15.0  # [-] Eq. 2 action scale
+    p_bnd: float = 1.2  # [-] Eq. 2 action bound
+    v_ref: float = 20.0  # [m/s] the paper's reference speed; Eq. 1-3 do not use it
+    action_cap: float = 1e3  # [-] |a| is capped here inside Eq. 2 (float32 overflow)
+    reward_finish: float = 100.0  # [-] r_ter for reaching the finish
+    reward_damage: float = -10.0  # [-] r_ter for touching a barrier
+    reward_off_track: float = -10.0  # [-] r_ter for |track_pos| > off_track
+    reward_turned_back: float = -10.0  # [-] r_ter for cos(angle) < 0
+    reward_backwards: float = -10.0  # [-] r_ter for ds/dt < backwards_speed
+    reward_low_progress: float = -10.0  # [-] r_ter for low progress
+    reward_non_finite: float = 0.0  # [-] r_ter for a non-finite physics state (ours)
+    off_track: float = 1.2  # [-] |track_pos| beyond which the car is off track
+    low_progress_steps: int = 500  # [-] agent steps after which low progress counts
+    backwards_speed: float = -0.1  # [m/s] ds/dt below this is progress backwards
+    substeps: int = 25  # [-] physics steps per agent step (0.05 s at 2 ms)
+    start: str = "standing"  # "standing" (start line, centre, at rest) or "random"
+    obs_distance_scale: str = "track_length"  # or "none" (raw metres)
+    skid_factor: float = 0.0  # [-] tyre skid factor (0 TORCS "pro", 0.3 "semi-pro")
+    body_length: float = 4.39  # [m] car body, centred on the CG (damage test)
+    body_width: float = 1.94  # [m]
+    random_offset: float = 0.25  # [-] random start: max |d| as a share of half width
+    random_heading: float = 0.1  # [rad] random start: max heading error
+    random_lateral_accel: float = 8.0  # [m/s^2] random start: v^2 kappa below this
+    random_max_speed: float = 40.0  # [m/s] random start: speed cap
+    random_lookahead: float = 80.0  # [m] random start: curvature looked at ahead
+
+    def __post_init__(self):
+        def number(name, positive=True, allow_inf=False, integer=False):
+            value = getattr(self, name)
+            kind = int if integer else (int, float)
+            if isinstance(value, bool) or not isinstance(value, kind):
+                want = "an integer" if integer else "a number"
+                raise ValueError(f"{name} must be {want}, got {value!r}")
+            if math.isnan(value) or (math.isinf(value) and not allow_inf):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+            if positive and not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+
+        for name in ("finish_distance", "p_sc", "action_cap", "off_track"):
+            number(name)
+        number("time_limit", allow_inf=True)
+        number("substeps", integer=True)
+        number("low_progress_steps", positive=False, integer=True)
+        if self.low_progress_steps < 0:
+            raise ValueError(
+                f"low_progress_steps must be >= 0: {self.low_progress_steps}"
+            )
+        for name in ("p_bnd", "v_ref", "backwards_speed", "skid_factor"):
+            number(name, positive=False)
+        for name in (f"reward_{t}" for t in (*TERMINATIONS, "non_finite")):
+            number(name, positive=False)
+        for name in ("body_length", "body_width", "random_lateral_accel"):
+            number(name)
+        for name in ("random_max_speed", "random_lookahead"):
+            number(name)
+        for name in ("random_offset", "random_heading"):
+            number(name, positive=False)
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.start not in _STARTS:
+            raise ValueError(f"start must be one of {_STARTS}, got {self.start!r}")
+        if self.obs_distance_scale not in _DISTANCE_SCALES:
+            raise ValueError(
+                f"obs_distance_scale must be one of {_DISTANCE_SCALES}, "
+                f"got {self.obs_distance_scale!r}"
+            )
+
+    @property
+    def dt(self) -> float:
+        """[s] agent step."""
+        return self.substeps * dynamics.DT
+
+    @property
+    def limit_steps(self) -> float:
+        """Agent steps at which the episode is truncated (inf for no limit)."""
+        if math.isinf(self.time_limit):
+            return math.inf
+        return math.ceil(self.time_limit / self.dt - 1e-9)
+
+
+@pytree_dataclass
+class EnvState:
+    """Everything that restarts with an episode (brax's ``pipeline_state``)."""
+
+    car: dynamics.VehicleState
+    s: jax.Array  # [m] CG's arc length at the end of the last agent step, [0, length)
+    d: jax.Array  # [m] CG's lateral offset, + left
+    angle: jax.Array  # [rad] car x axis to centre-line direction, CCW +
+    start_s: jax.Array  # [m] arc length at the episode's start
+    distance: jax.Array  # [m] episode distance: sum of Eq. 1's progress
+    steps: jax.Array  # [-] int32 agent steps taken in this episode
+    episode_reward: jax.Array  # [-] sum of Eq. 3 so far
+    lap_time: jax.Array  # [s] time at which distance crossed finish_distance; NaN
+
+
+def _f32(x) -> jax.Array:
+    return jnp.asarray(x, jnp.float32)
+
+
+def action_penalty(action: jax.Array, config: EnvConfig) -> jax.Array:
+    """Eq. 2: ``sum_i (|a_i| / p_sc - p_bnd + 1)^2`` on the raw action.
+
+    Args:
+      action: [A] the action received (non-finite entries already replaced by 0).
+      config: p_sc, p_bnd and the cap of |a|.
+
+    Returns:
+      [-] scalar penalty (>= 0; 0 where every |a_i| = p_sc (p_bnd - 1) = 3).
+    """
+    a = jnp.minimum(jnp.abs(action), config.action_cap)
+    return jnp.sum((a / config.p_sc - config.p_bnd + 1.0) ** 2)
+
+
+def wrap_progress(ds: jax.Array, length: jax.Array) -> jax.Array:
+    """Eq. 1 across the start/finish line: ``ds`` wrapped into [-length/2, length/2)."""
+    return jnp.mod(ds + 0.5 * length, length) - 0.5 * length
+
+
+def track_speed(track: trk.Track, s, d, angle, vx, vy) -> jax.Array:
+    """Speed along the track ``ds/dt = (vx cos(angle) - vy sin(angle)) / (1 - k d)``.
+
+    Args:
+      track: the track. s, d: [m] CG's Frenet coordinates. angle: [rad] car to track.
+      vx, vy: [m/s] CG velocity in the car frame.
+
+    Returns:
+      [m/s] rate of change of the arc length (1 - k d floored at 0.05).
+    """
+    kappa = trk.interp(track, track.curvature, s)
+    along = vx * jnp.cos(angle) - vy * jnp.sin(angle)
+    return along / jnp.maximum(1.0 - kappa * d, 0.05)
+
+
+def wheel_surface(
+    params: dynamics.VehicleParams, track: trk.Track, s, d, angle
+) -> dynamics.Surface:
+    """The ground under each wheel: road, border or side zone of its side.
+
+    A wheel's lateral offset is ``d + x_w sin(angle) + y_w cos(angle)``; the widths
+    are taken at the CG's arc length ``s``.
+
+    Returns:
+      Surface with friction and rolling resistance, (4,) each.
+    """
+    lat = d + params.wheel_x * jnp.sin(angle) + params.wheel_y * jnp.cos(angle)
+    at = lambda values: trk.interp(track, values, s)  # noqa: E731
+    left = lat >= 0.0
+    off = jnp.abs(lat)
+    road = jnp.where(left, at(track.width_left), at(track.width_right))
+    border = road + jnp.where(left, at(track.border_left), at(track.border_right))
+
+    def pick(on_road, left_border, right_border, left_side, right_side):
+        on_border = jnp.where(left, at(left_border), at(right_border))
+        on_side = jnp.where(left, at(left_side), at(right_side))
+        return jnp.where(
+            off <= road, at(on_road), jnp.where(off <= border, on_border, on_side)
+        )
+
+    friction = pick(
+        track.friction_road,
+        track.friction_border_left,
+        track.friction_border_right,
+        track.friction_side_left,
+        track.friction_side_right,
+    )
+    rolling = pick(
+        track.rolling_road,
+        track.rolling_border_left,
+        track.rolling_border_right,
+        track.rolling_side_left,
+        track.rolling_side_right,
+    )
+    return dynamics.Surface(friction=friction, rolling_resistance=rolling)
+
+
+def body_touches_barrier(track: trk.Track, s, d, angle, config: EnvConfig) -> jax.Array:
+    """Damage test: any body corner beyond a barrier face (at the CG's arc length)."""
+    cx = 0.5 * config.body_length * jnp.array([1.0, 1.0, -1.0, -1.0])
+    cy = 0.5 * config.body_width * jnp.array([1.0, -1.0, 1.0, -1.0])
+    lat = d + cx * jnp.sin(angle) + cy * jnp.cos(angle)
+    left = trk.interp(track, track.barrier_left, s)
+    right = trk.interp(track, track.barrier_right, s)
+    return jnp.any((lat > left) | (lat < -right))
+
+
+def _zero_physics_info(params, car) -> dict[str, jax.Array]:
+    """A physics-info dict of the right structure for a car at rest (reset)."""
+    shapes = jax.eval_shape(
+        lambda: dynamics.step(
+            params, car, jnp.zeros(dynamics.action_size(params)), None
+        )[1]
+    )
+    info = {k: jnp.zeros(v.shape, v.dtype) for k, v in shapes.items()}
+    R = params.wheel_radius
+    info.update(
+        vx=car.vx,
+        vy=car.vy,
+        speed=jnp.sqrt(car.vx**2 + car.vy**2),
+        yaw_rate=car.yaw_rate,
+        steer=car.steer,
+        wheel_omega=car.wheel_omega,
+        wheel_speed=car.wheel_omega * R,
+        fz=params.static_load,
+    )
+    if dynamics.is_passive(params):
+        info["gear"] = (car.powertrain.gear + 1).astype(jnp.float32)
+        info["engine_rpm"] = car.powertrain.engine_omega * (30.0 / jnp.pi)
+    return info
+
+
+def _frenet(track, car, s_hint):
+    s, d, heading = trk.project(track, car.x, car.y, s_hint)
+    angle = trk.wrap_angle(car.yaw - heading)
+    return s, d, angle
+
+
+def observe(
+    track: trk.Track,
+    params: dynamics.VehicleParams,
+    ps: EnvState,
+    angle: jax.Array,
+    ax: jax.Array,
+    ay: jax.Array,
+    config: EnvConfig,
+) -> jax.Array:
+    """The paper's 28 observations, scaled (SPEC §1 table).
+
+    Returns:
+      [28] float32: 0-16 lidar / 300 m; 17-20 wheel speeds FL, FR, RL, RR / 80 m/s;
+      21 episode distance / track length (or m); 22 angle / pi; 23 vx / 300 m/s;
+      24 vy / 300 m/s; 25 yaw rate / pi; 26 ax / 100 m/s^2; 27 ay / 100 m/s^2.
+    """
+    car = ps.car
+    rays = lidar.scan(track, car.x, car.y, car.yaw, ps.s)
+    wheel_speed = car.wheel_omega * params.wheel_radius
+    scale = track.length if config.obs_distance_scale == "track_length" else 1.0
+    obs = jnp.concatenate(
+        [
+            rays / LIDAR_SCALE,
+            wheel_speed / WHEEL_SPEED_SCALE,
+            jnp.stack(
+                [
+                    ps.distance / scale,
+                    angle / ANGLE_SCALE,
+                    car.vx / VELOCITY_SCALE,
+                    car.vy / VELOCITY_SCALE,
+                    car.yaw_rate / YAW_RATE_SCALE,
+                    ax / ACCEL_SCALE,
+                    ay / ACCEL_SCALE,
+                ]
+            ),
+        ]
+    )
+    return obs.astype(jnp.float32)
+
+
+def _telemetry(track, ps: EnvState, angle, ax, ay, phys: dict, time) -> dict:
+    car = ps.car
+    tel = {
+        "time": time,
+        "episode_distance": ps.distance,
+        "s": ps.s,
+        "d": ps.d,
+        "track_pos": trk.track_pos(track, ps.s, ps.d),
+        "angle": angle,
+        "x": car.x,
+        "y": car.y,
+        "yaw": car.yaw,
+        "vx": car.vx,
+        "vy": car.vy,
+        "speed": jnp.sqrt(car.vx**2 + car.vy**2),
+        "yaw_rate": car.yaw_rate,
+        "ax": ax,
+        "ay": ay,
+        "lap_time": ps.lap_time,
+    }
+    for key in (
+        "steer",
+        "wheel_omega",
+        "wheel_speed",
+        "drive_torque",
+        "brake_torque",
+        "fz",
+        "fx",
+        "fy",
+        "slip_ratio",
+        "slip_angle",
+        "gear",
+        "engine_rpm",
+    ):
+        if key in phys:
+            tel[key] = phys[key]
+    return {k: _f32(v) for k, v in tel.items()}
+
+
+def _zero_metrics() -> dict[str, jax.Array]:
+    return {name: _f32(0.0) for name in METRICS}
+
+
+def reset(
+    params: dynamics.VehicleParams,
+    track: trk.Track,
+    config: EnvConfig,
+    rng: jax.Array,
+) -> State:
+    """A new episode (pure function form of :meth:`RacingEnv.reset`).
+
+    Standing start: CG on the start line (s = 0) at the road's centre, heading along
+    the centre line, at rest; ``rng`` is unused. Random start: s uniform on [0,
+    length), d uniform within ``random_offset`` of the half width, heading error
+    uniform within ``random_heading``, forward speed uniform below the local limit
+    ``sqrt(random_lateral_accel / max |curvature|)`` over the next
+    ``random_lookahead`` metres (capped at ``random_max_speed``).
+    """
+    if config.start == "standing":
+        s0, d0, dh, v0 = _f32(0.0), _f32(0.0), _f32(0.0), _f32(0.0)
+    else:
+        k_s, k_d, k_h, k_v = jax.random.split(rng, 4)
+        s0 = jax.random.uniform(k_s, (), jnp.float32, 0.0, 1.0) * track.length
+        u = jax.random.uniform(k_d, (), jnp.float32, -1.0, 1.0)
+        half = jnp.where(
+            u >= 0.0,
+            trk.interp(track, track.width_left, s0),
+            trk.interp(track, track.width_right, s0),
+        )
+        d0 = u * config.random_offset * half
+        dh = jax.random.uniform(
+            k_h, (), jnp.float32, -config.random_heading, config.random_heading
+        )
+        ahead = s0 + jnp.linspace(0.0, config.random_lookahead, 17)
+        kappa = jnp.max(jnp.abs(trk.interp(track, track.curvature, ahead)))
+        v_lim = jnp.sqrt(config.random_lateral_accel / jnp.maximum(kappa, 1e-6))
+        v_lim = jnp.minimum(v_lim, config.random_max_speed)
+        v0 = jax.random.uniform(k_v, (), jnp.float32) * v_lim
+    # Centre-line point and direction at s0 from the segment it lies on.
+    i = jnp.floor(jnp.mod(s0, track.length) / track.spacing).astype(jnp.int32)
+    j = (i + 1) % track.n
+    f = jnp.mod(s0, track.length) / track.spacing - i
+    ex, ey = track.x[j] - track.x[i], track.y[j] - track.y[i]
+    heading = jnp.arctan2(ey, ex)
+    cx, cy = track.x[i] + f * ex, track.y[i] + f * ey
+    x = cx - jnp.sin(heading) * d0
+    y = cy + jnp.cos(heading) * d0
+    car = dynamics.init_state(params, x, y, trk.wrap_angle(heading + dh), v0)
+    s, d, angle = _frenet(track, car, s0)
+    ps = EnvState(
+        car=car,
+        s=s,
+        d=d,
+        angle=angle,
+        start_s=s,
+        distance=_f32(0.0),
+        steps=jnp.asarray(0, jnp.int32),
+        episode_reward=_f32(0.0),
+        lap_time=_f32(jnp.nan),
+    )
+    zero = _f32(0.0)
+    obs = observe(track, params, ps, angle, zero, zero, config)
+    phys = _zero_physics_info(params, car)
+    info = {
+        "telemetry": _telemetry(track, ps, angle, zero, zero, phys, zero),
+        "truncation": zero,
+    }
+    return State(
+        pipeline_state=ps,
+        obs=obs,
+        reward=zero,
+        done=zero,
+        metrics=_zero_metrics(),
+        info=info,
+    )
+
+
+def _tree_finite(tree) -> jax.Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree_util.tree_leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return jnp.all(jnp.stack(leaves))
+
+
+def step(
+    params: dynamics.VehicleParams,
+    track: trk.Track,
+    config: EnvConfig,
+    state: State,
+    action: jax.Array,
+) -> State:
+    """One agent step (pure function form of :meth:`RacingEnv.step`).
+
+    Args:
+      params, track, config: the environment.
+      state: the current `State` (its ``pipeline_state`` an `EnvState`).
+      action: [A] the raw action (any real values; NaN/inf count as 0).
+
+    Returns:
+      The next `State`; ``done`` = terminated or truncated (time limit), with
+      ``info["truncation"]`` = 1 only for the time limit.
+    """
+    ps: EnvState = state.pipeline_state
+    action = jnp.asarray(action, jnp.float32)
+    finite_action = jnp.isfinite(action)
+    action = jnp.where(finite_action, action, 0.0)
+    r_act = action_penalty(action, config)
+    controls = jnp.clip(action, -1.0, 1.0)
+
+    car0 = ps.car
+    angle0 = ps.angle
+    surface = wheel_surface(params, track, ps.s, ps.d, angle0)
+
+    info0 = jax.eval_shape(lambda: dynamics.step(params, car0, controls, surface)[1])
+    info0 = {k: jnp.zeros(v.shape, v.dtype) for k, v in info0.items()}
+
+    def body(carry, _):
+        car, _, sum_ax, sum_ay = carry
+        car, phys = dynamics.step(params, car, controls, surface)
+        return (car, phys, sum_ax + phys["ax"], sum_ay + phys["ay"]), (car.x, car.y)
+
+    zero = _f32(0.0)
+    (car1, phys, sum_ax, sum_ay), (xs, ys) = jax.lax.scan(
+        body, (car0, info0, zero, zero), None, length=config.substeps
+    )
+    ax = sum_ax / config.substeps
+    ay = sum_ay / config.substeps
+
+    s1, d1, angle1 = _frenet(track, car1, ps.s)
+    finite = _tree_finite(car1) & jnp.isfinite(ax) & jnp.isfinite(ay)
+    finite = finite & jnp.isfinite(s1) & jnp.isfinite(d1)
+    car1 = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), car1, car0)
+    s1 = jnp.where(finite, s1, ps.s)
+    d1 = jnp.where(finite, d1, ps.d)
+    angle1 = jnp.where(finite, angle1, angle0)
+    ax = jnp.where(finite, ax, 0.0)
+    ay = jnp.where(finite, ay, 0.0)
+    phys = jax.tree_util.tree_map(lambda v: jnp.where(finite, v, 0.0), phys)
+
+    r_progress = wrap_progress(s1 - ps.s, track.length)
+    distance = ps.distance + r_progress
+    steps = ps.steps + 1
+    time_prev = ps.steps.astype(jnp.float32) * config.dt
+    time = steps.astype(jnp.float32) * config.dt
+
+    # Lap time: substep progress from positions along the step's initial tangent,
+    # rescaled to the exact end-of-step progress.
+    h0 = car0.yaw - angle0
+    along = (xs - car0.x) * jnp.cos(h0) + (ys - car0.y) * jnp.sin(h0)
+    along = jnp.concatenate([jnp.zeros(1), along])
+    total = along[-1]
+    moving = jnp.abs(total) > 1e-6
+    frac_path = jnp.where(
+        moving,
+        along / jnp.where(moving, total, 1.0),
+        jnp.linspace(0.0, 1.0, along.size),
+    )
+    cum = ps.distance + frac_path * r_progress  # [substeps + 1]
+    need = config.finish_distance
+    crossed = (cum[1:] >= need) & (cum[:-1] < need)
+    k = jnp.argmax(crossed)
+    lo, hi = cum[k], cum[k + 1]
+    frac = jnp.clip((need - lo) / jnp.where(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+    t_cross = time_prev + (k + frac) * dynamics.DT
+    finished = distance >= need
+    just_finished = finished & jnp.isnan(ps.lap_time) & finite
+    lap_time = jnp.where(
+        just_finished, jnp.where(jnp.any(crossed), t_cross, time), ps.lap_time
+    )
+
+    v_s = track_speed(track, s1, d1, angle1, car1.vx, car1.vy)
+    tpos = trk.track_pos(track, s1, d1)
+    episode_reward_pre = ps.episode_reward + r_progress - r_act
+    conditions = jnp.stack(
+        [
+            finished,
+            body_touches_barrier(track, s1, d1, angle1, config),
+            jnp.abs(tpos) > config.off_track,
+            jnp.cos(angle1) < 0.0,
+            v_s < config.backwards_speed,
+            (steps > config.low_progress_steps) & (episode_reward_pre < 0.0),
+        ]
+    )
+    conditions = conditions & finite
+    first = jnp.argmax(conditions)
+    any_term = jnp.any(conditions)
+    flags = (jnp.arange(len(TERMINATIONS)) == first) & any_term
+    rewards = jnp.array([getattr(config, f"reward_{t}") for t in TERMINATIONS])
+    r_ter = jnp.where(any_term, rewards[first], 0.0)
+    r_ter = jnp.where(finite, r_ter, config.reward_non_finite)
+    r_progress = jnp.where(finite, r_progress, 0.0)
+    distance = jnp.where(finite, distance, ps.distance)
+    reward = r_progress + r_ter - r_act
+    terminated = any_term | ~finite
+    truncated = (steps >= config.limit_steps) & ~terminated
+
+    ps1 = EnvState(
+        car=car1,
+        s=s1,
+        d=d1,
+        angle=angle1,
+        start_s=ps.start_s,
+        distance=distance,
+        steps=steps,
+        episode_reward=ps.episode_reward + reward,
+        lap_time=lap_time,
+    )
+    obs = observe(track, params, ps1, angle1, ax, ay, config)
+    obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
+
+    metrics = {
+        "reward_progress": r_progress,
+        "reward_termination": r_ter,
+        "reward_action": r_act,
+        **{f"term_{t}": flags[i] for i, t in enumerate(TERMINATIONS)},
+        "term_non_finite": ~finite,
+        "nonfinite_actions": jnp.sum(~finite_action),
+    }
+    info = dict(state.info)
+    info["telemetry"] = _telemetry(track, ps1, angle1, ax, ay, phys, time)
+    info["truncation"] = _f32(truncated)
+    return State(
+        pipeline_state=ps1,
+        obs=obs,
+        reward=_f32(reward),
+        done=_f32(terminated | truncated),
+        metrics={k: _f32(v) for k, v in metrics.items()},
+        info=info,
+    )
+
+
+@jax.tree_util.register_pytree_node_class
+class RacingEnv(Env):
+    """brax `Env` for one car on one track (SPEC §4.1).
+
+    The car parameters and the track are pytree leaves of the env (the config is
+    static), so ``jax.jit(lambda env, s, a: env.step(s, a))`` traces them and they
+    can be swapped or vmapped; closing over the env bakes them in as constants.
+
+    Attributes:
+      params: `a4wd_jax.dynamics.VehicleParams`.
+      track: `a4wd_jax.track.Track`.
+      config: `EnvConfig`.
+    """
+
+    def __init__(
+        self, params: dynamics.VehicleParams, track: trk.Track, config: EnvConfig
+    ):
+        self.params = params
+        self.track = track
+        self.config = config
+
+    def tree_flatten(self):
+        return (self.params, self.track), self.config
+
+    @classmethod
+    def tree_unflatten(cls, config, children):
+        return cls(children[0], children[1], config)
+
+    def reset(self, rng: jax.Array) -> State:
+        """A new episode; deterministic for a fixed ``rng``. See `reset`."""
+        return reset(self.params, self.track, self.config, rng)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One agent step of 0.05 s. See `step`."""
+        return step(self.params, self.track, self.config, state, action)
+
+    @property
+    def observation_size(self) -> int:
+        return OBSERVATION_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return dynamics.action_size(self.params)
+
+    @property
+    def backend(self) -> str:
+        return "a4wd_jax"
+
+    @property
+    def dt(self) -> float:
+        """[s] agent step (0.05 s)."""
+        return self.config.dt
+
+    @property
+    def episode_length(self) -> int:
+        """Agent steps in the time limit (3000 for 150 s): brax's ``episode_length``."""
+        limit = self.config.limit_steps
+        return 3000 if math.isinf(limit) else int(limit)
+
+
+def make_env(
+    car: str = "active",
+    track: str | Path | trk.Track = "brondehach",
+    **overrides: Any,
+) -> RacingEnv:
+    """The racing environment of SPEC §4 (a ``brax.envs.base.Env``).
+
+    Args:
+      car: ``"active"`` (steer + 4 wheel torques) or ``"passive"`` (steer + pedal).
+      track: a shipped track name, a TORCS ``.xml`` / TUMFTM ``.csv`` / ``.npz`` path,
+        or a `Track`.
+      **overrides: fields of `EnvConfig` (e.g. ``finish_distance``, ``time_limit``,
+        ``start="random"``, ``skid_factor``).
+
+    Returns:
+      The env (observation 28, action 5 or 2).
+
+    Raises:
+      ValueError: unknown car, unknown override, or a bad value (the message says
+        which); `a4wd_jax.track.TrackError` (a ValueError) for a bad track.
+    """
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(
+            f"unknown environment option(s) {unknown}: expected some of {sorted(names)}"
+        )
+    config = EnvConfig(**overrides)
+    params = cars.make(car, skid_factor=config.skid_factor)
+    if not isinstance(track, trk.Track):
+        track = trk.load(track)
+    return RacingEnv(params, track, config)
