@@ -1,4 +1,4 @@
-"""The racing environment: observation, reward (paper Eq. 1-3), terminations, brax `Env`.
+"""Racing environment: observation, reward (paper Eq. 1-3), terminations, brax `Env`.
 
 One environment (one car on one track); batch it with ``jax.vmap`` or the wrappers of
 :mod:`a4wd_jax.wrappers`. Sources: Bári & Palkovics (2025), Table "Observation vector
@@ -296,7 +296,7 @@ def _zero_physics_info(params, car) -> dict[str, jax.Array]:
         )[1]
     )
     info = {k: jnp.zeros(v.shape, v.dtype) for k, v in shapes.items()}
-    R = params.wheel_radius
+    radius = params.wheel_radius
     info.update(
         vx=car.vx,
         vy=car.vy,
@@ -304,7 +304,7 @@ def _zero_physics_info(params, car) -> dict[str, jax.Array]:
         yaw_rate=car.yaw_rate,
         steer=car.steer,
         wheel_omega=car.wheel_omega,
-        wheel_speed=car.wheel_omega * R,
+        wheel_speed=car.wheel_omega * radius,
         fz=params.static_load,
     )
     if dynamics.is_passive(params):
@@ -514,20 +514,19 @@ def step(
     angle0 = ps.angle
     surface = wheel_surface(params, track, ps.s, ps.d, angle0)
 
-    info0 = jax.eval_shape(lambda: dynamics.step(params, car0, controls, surface)[1])
-    info0 = {k: jnp.zeros(v.shape, v.dtype) for k, v in info0.items()}
-
-    def body(carry, _):
-        car, _, sum_ax, sum_ay = carry
+    def body(car, _):
         car, phys = dynamics.step(params, car, controls, surface)
-        return (car, phys, sum_ax + phys["ax"], sum_ay + phys["ay"]), (car.x, car.y)
+        return car, (car.x, car.y, phys["ax"], phys["ay"])
 
-    zero = _f32(0.0)
-    (car1, phys, sum_ax, sum_ay), (xs, ys) = jax.lax.scan(
-        body, (car0, info0, zero, zero), None, length=config.substeps
+    # The last substep outside the scan, so that its info need not be carried.
+    car_pre, (xs, ys, axs, ays) = jax.lax.scan(
+        body, car0, None, length=config.substeps - 1
     )
-    ax = sum_ax / config.substeps
-    ay = sum_ay / config.substeps
+    car1, phys = dynamics.step(params, car_pre, controls, surface)
+    xs = jnp.append(xs, car1.x)
+    ys = jnp.append(ys, car1.y)
+    ax = (jnp.sum(axs) + phys["ax"]) / config.substeps
+    ay = (jnp.sum(ays) + phys["ay"]) / config.substeps
 
     s1, d1, angle1 = _frenet(track, car1, ps.s)
     finite = _tree_finite(car1) & jnp.isfinite(ax) & jnp.isfinite(ay)
