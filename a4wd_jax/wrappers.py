@@ -1,0 +1,156 @@
+"""Batching, episode statistics and auto-reset for the racing env (brax `Wrapper`s).
+
+brax's own training wrappers (``brax.envs.wrappers.training``) also work on
+:class:`a4wd_jax.env.RacingEnv`; these differ where bootstrapping and fresh starts
+need it (SPEC §4.1):
+
+* `AutoResetWrapper` resets each finished env afresh, with a new key per env (so
+  random starts differ from episode to episode; brax restores a cached first state),
+  and keeps the finished episode's last observation in ``info["final_obs"]`` so that
+  a time-limit truncation can be bootstrapped with V(final_obs).
+* `EpisodeWrapper` keeps running per-episode sums (return, length, every metric) in
+  ``info["episode_metrics"]``; on a ``done`` step they hold the finished episode's
+  totals and they restart on the next step. The time limit itself is the env's own
+  (``EnvConfig.time_limit``), not the wrapper's.
+
+Order: ``AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))``, as `wrap`
+builds it. On a step where an env finishes, ``obs`` and ``pipeline_state`` are the new
+episode's first ones, while ``reward``, ``done``, ``metrics``, ``info["telemetry"]``
+and ``info["truncation"]`` describe the step that ended the old episode.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+
+def _batch_ndim(keys: jax.Array) -> int:
+    """Number of batch axes of a PRNG key array (raw uint32 [..., 2] or typed)."""
+    if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        return keys.ndim
+    return keys.ndim - 1
+
+
+def _split(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Split every key of a batch of keys in two (same shapes as ``keys``)."""
+    split = jax.random.split
+    for _ in range(_batch_ndim(keys)):
+        split = jax.vmap(split)
+    both = split(keys)
+    axis = _batch_ndim(keys)
+    return jnp.take(both, 0, axis=axis), jnp.take(both, 1, axis=axis)
+
+
+class VmapWrapper(Wrapper):
+    """Vectorises an env with ``jax.vmap``.
+
+    Args:
+      env: the env for one car.
+      batch_size: if given, `reset` also accepts one key and splits it into this many.
+    """
+
+    def __init__(self, env: Env, batch_size: int | None = None):
+        super().__init__(env)
+        self.batch_size = batch_size
+
+    def reset(self, rng: jax.Array) -> State:
+        """Args: rng: one key (with ``batch_size``) or [B] keys. Returns: [B] states."""
+        if self.batch_size is not None and _batch_ndim(rng) == 0:
+            rng = jax.random.split(rng, self.batch_size)
+        return jax.vmap(self.env.reset)(rng)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Args: state: [B] states; action: [B, A]. Returns: [B] states."""
+        return jax.vmap(self.env.step)(state, action)
+
+
+class EpisodeWrapper(Wrapper):
+    """Running per-episode sums in ``info["episode_metrics"]``.
+
+    Keys: ``return`` (sum of rewards), ``length`` (agent steps) and every entry of
+    ``metrics`` (so ``term_*`` give the episode's end reason, ``nonfinite_actions``
+    its count). Works batched or not.
+    """
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        zeros = jnp.zeros_like(state.reward)
+        sums = {"return": zeros, "length": zeros}
+        sums.update({k: jnp.zeros_like(v) for k, v in state.metrics.items()})
+        info = dict(state.info)
+        info["episode_metrics"] = sums
+        info["episode_done"] = jnp.zeros_like(state.done)
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        keep = 1.0 - state.info["episode_done"]
+        nstate = self.env.step(state, action)
+        old = state.info["episode_metrics"]
+        sums = {
+            "return": old["return"] * keep + nstate.reward,
+            "length": old["length"] * keep + 1.0,
+        }
+        sums.update({k: old[k] * keep + v for k, v in nstate.metrics.items()})
+        info = dict(nstate.info)
+        info["episode_metrics"] = sums
+        info["episode_done"] = nstate.done
+        return nstate.replace(info=info)
+
+
+class AutoResetWrapper(Wrapper):
+    """Resets each finished env afresh (new key) and keeps ``info["final_obs"]``.
+
+    Each env's key lives in ``info["rng"]``; it is split on every step, one half for
+    a possible reset. The resets run only on steps where some env finished
+    (``lax.cond`` over the batch), and replace ``pipeline_state`` and ``obs`` where
+    ``done``. ``info["final_obs"]`` is the observation the env reached on this step,
+    before any reset (equal to ``obs`` where not done).
+    """
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        batch = state.done.shape
+        if batch and _batch_ndim(rng) == 0:
+            rng = jax.random.split(jax.random.fold_in(rng, 1), batch[0])
+        else:
+            rng = _split(rng)[1]
+        info = dict(state.info)
+        info["rng"] = rng
+        info["final_obs"] = state.obs
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        nstate = self.env.step(state, action)
+        keys, reset_keys = _split(state.info["rng"])
+        done = nstate.done > 0.0
+
+        def where_done(new, old):
+            mask = jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim))
+            return jnp.where(mask, new, old)
+
+        def fresh(_):
+            first = self.env.reset(reset_keys)
+            return jax.tree_util.tree_map(
+                where_done,
+                (first.pipeline_state, first.obs),
+                (nstate.pipeline_state, nstate.obs),
+            )
+
+        def keep(_):
+            return nstate.pipeline_state, nstate.obs
+
+        pipeline_state, obs = jax.lax.cond(jnp.any(done), fresh, keep, None)
+        info = dict(nstate.info)
+        info["rng"] = keys
+        info["final_obs"] = nstate.obs
+        return nstate.replace(pipeline_state=pipeline_state, obs=obs, info=info)
+
+
+def wrap(env: Env, num_envs: int) -> Wrapper:
+    """``AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))``.
+
+    ``reset(key)`` then gives ``num_envs`` envs; ``step(state, actions [num_envs, A])``.
+    """
+    return AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))
