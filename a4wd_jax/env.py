@@ -476,6 +476,12 @@ def reset(
     )
 
 
+def _finite(x: jax.Array) -> jax.Array:
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        return x
+    return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def _tree_finite(tree) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x))
@@ -531,10 +537,13 @@ def step(
     s1, d1, angle1 = _frenet(track, car1, ps.s)
     finite = _tree_finite(car1) & jnp.isfinite(ax) & jnp.isfinite(ay)
     finite = finite & jnp.isfinite(s1) & jnp.isfinite(d1)
-    car1 = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), car1, car0)
-    s1 = jnp.where(finite, s1, ps.s)
-    d1 = jnp.where(finite, d1, ps.d)
-    angle1 = jnp.where(finite, angle1, angle0)
+    # Fallback: the previous state, itself made finite (it is, unless handed in).
+    car1 = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(finite, a, _finite(b)), car1, car0
+    )
+    s1 = jnp.where(finite, s1, _finite(ps.s))
+    d1 = jnp.where(finite, d1, _finite(ps.d))
+    angle1 = jnp.where(finite, angle1, _finite(angle0))
     ax = jnp.where(finite, ax, 0.0)
     ay = jnp.where(finite, ay, 0.0)
     phys = jax.tree_util.tree_map(lambda v: jnp.where(finite, v, 0.0), phys)
@@ -591,7 +600,7 @@ def step(
     r_ter = jnp.where(any_term, rewards[first], 0.0)
     r_ter = jnp.where(finite, r_ter, config.reward_non_finite)
     r_progress = jnp.where(finite, r_progress, 0.0)
-    distance = jnp.where(finite, distance, ps.distance)
+    distance = jnp.where(finite, distance, _finite(ps.distance))
     reward = r_progress + r_ter - r_act
     terminated = any_term | ~finite
     truncated = (steps >= config.limit_steps) & ~terminated
