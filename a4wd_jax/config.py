@@ -1,0 +1,196 @@
+"""Training configuration: one frozen dataclass and its presets.
+
+* ``paper``: the study's settings (SPEC §1, the paper's "Training parameters" table,
+  SB3 defaults where it is silent), exactly: 24 envs x 2048 steps per rollout (49,152
+  samples), 10 epochs of minibatch 512, gamma 0.995, GAE 0.95, clip 0.2, value clip
+  0.2, entropy 0.01, value coefficient 0.5, max grad norm 0.5, Adam eps 1e-5, learning
+  rate 2.5e-4 -> 0.5e-4 over a horizon of 1.5e9 steps, the 300-600-600 (+600) network.
+  With ``--envs N`` the rollout size is kept: 49,152 / N steps per env.
+* ``cpu``: what trains well on 2 CPU cores: 2048 envs x 16 steps (32,768 samples), a
+  128-128 (+128) network, 4 epochs of minibatch 4096. No value clipping and rewards
+  scaled by 0.1 for the learner: with the paper's returns in metres (V ~ 500) and SB3's
+  value clipping, V moves at most 0.2 per rollout and the critic needs thousands of
+  rollouts to reach the returns' scale (SPEC §1); unclipped, a critic on returns of
+  order 50 converges within tens of iterations. Logged rewards and returns stay in the
+  env's units.
+* ``tiny``: a few envs and a small network, for tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a training run (saved as ``config.json`` in the run directory).
+
+    Structural fields (env count, steps, layer sizes) fix compiled shapes.
+    """
+
+    preset: str = "cpu"
+    # What is trained.
+    car: str = "active"  # "active" | "passive"
+    track: str = "brondehach"  # shipped name or a path to a TORCS XML / TUMFTM CSV
+    skid_factor: float = 0.0  # [-] TORCS tyre skid factor (0 = "pro")
+    start: str = "standing"  # env start: "standing" | "random"
+    # Rollout.
+    num_envs: int = 2048
+    rollout_steps: int = 16  # agent steps per env per iteration
+    stagger_steps: int = 200  # envs start at random offsets in [0, this) (SPEC §5)
+    # PPO (SB3 semantics, see a4wd_jax.ppo).
+    num_epochs: int = 4
+    minibatch_size: int = 4096
+    gamma: float = 0.995
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    clip_value: float | None = None  # SB3 clip_range_vf; None = no value clipping
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-5
+    lr_start: float = 3e-4
+    lr_end: float = 0.5e-4
+    lr_horizon: float = 5e7  # [env steps] where the linear schedule reaches lr_end
+    normalize_advantage: bool = True
+    reward_scale: float = 0.1  # rewards multiplied by this for the learner only
+    # Network.
+    trunk: tuple[int, ...] = (128, 128)
+    value_layers: tuple[int, ...] = (128,)
+    log_std_init: float = 0.0
+    # Run.
+    total_steps: int = 20_000_000  # [env steps]
+    seed: int = 0
+    eval_every: int = 500_000  # [env steps] deterministic evaluation lap
+    checkpoint_every: int = 50  # [iterations]
+    iterations_per_call: int = 1  # iterations compiled into one call
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per iteration."""
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_minibatches(self) -> int:
+        return self.batch_size // self.minibatch_size
+
+    def validate(self, num_devices: int = 1) -> TrainConfig:
+        """Raise ValueError naming the first bad field; return self."""
+        positive = (
+            "num_envs",
+            "rollout_steps",
+            "num_epochs",
+            "minibatch_size",
+            "total_steps",
+            "eval_every",
+            "checkpoint_every",
+            "iterations_per_call",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.car not in ("active", "passive"):
+            raise ValueError(f"car must be 'active' or 'passive', got {self.car!r}")
+        if self.batch_size % self.minibatch_size:
+            raise ValueError(
+                f"num_envs * rollout_steps = {self.batch_size} is not a multiple of "
+                f"minibatch_size {self.minibatch_size}"
+            )
+        if self.num_envs % num_devices or self.minibatch_size % num_devices:
+            raise ValueError(
+                f"num_envs ({self.num_envs}) and minibatch_size "
+                f"({self.minibatch_size}) must divide over the {num_devices} devices"
+            )
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        if self.stagger_steps < 0:
+            raise ValueError(f"stagger_steps must be >= 0, got {self.stagger_steps}")
+        if not (self.lr_start > 0 and self.lr_end > 0 and self.lr_horizon > 0):
+            raise ValueError("lr_start, lr_end and lr_horizon must be positive")
+        return self
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        data = json.loads(text)
+        for name in ("trunk", "value_layers"):
+            data[name] = tuple(data[name])
+        return cls(**data)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(
+        preset="paper",
+        num_envs=24,
+        rollout_steps=2048,
+        stagger_steps=200,
+        num_epochs=10,
+        minibatch_size=512,
+        gamma=0.995,
+        gae_lambda=0.95,
+        clip_eps=0.2,
+        clip_value=0.2,
+        ent_coef=0.01,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        adam_eps=1e-5,
+        lr_start=2.5e-4,
+        lr_end=0.5e-4,
+        lr_horizon=1.5e9,
+        reward_scale=1.0,
+        trunk=(300, 600, 600),
+        value_layers=(600,),
+        total_steps=1_500_000_000,
+        eval_every=240_000,
+        checkpoint_every=10,
+    ),
+    "cpu": TrainConfig(preset="cpu"),
+    "tiny": TrainConfig(
+        preset="tiny",
+        num_envs=8,
+        rollout_steps=16,
+        stagger_steps=8,
+        num_epochs=2,
+        minibatch_size=32,
+        trunk=(32, 32),
+        value_layers=(32,),
+        lr_start=1e-3,
+        lr_end=1e-3,
+        lr_horizon=1e6,
+        total_steps=1024,
+        eval_every=512,
+        checkpoint_every=2,
+    ),
+}
+
+
+def preset(name: str, **overrides) -> TrainConfig:
+    """A preset with fields overridden; ``num_envs`` keeps the paper's rollout size.
+
+    Raises:
+      ValueError: unknown preset or field, or a rollout size that does not divide.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: expected one of {sorted(PRESETS)}")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+    base = PRESETS[name]
+    if name == "paper" and "num_envs" in overrides and "rollout_steps" not in overrides:
+        n = overrides["num_envs"]
+        if not isinstance(n, int) or n <= 0 or PAPER_ROLLOUT % n:
+            raise ValueError(
+                f"--envs {n}: the paper preset keeps {PAPER_ROLLOUT} samples per "
+                "rollout, so the env count must divide it"
+            )
+        overrides = {**overrides, "rollout_steps": PAPER_ROLLOUT // n}
+    return dataclasses.replace(base, **overrides)

@@ -1,0 +1,387 @@
+"""PPO with Stable-Baselines3's semantics: small pure functions, one compiled loop.
+
+The study trained with SB3's PPO; this module reproduces its algorithm (SB3
+``PPO.train``, ``RolloutBuffer.compute_returns_and_advantage``, ``OnPolicyAlgorithm``):
+
+* Gaussian samples go to the environment unclipped (the env clips them for the car
+  and charges Eq. 2 on what it receives);
+* a time-limit truncation is bootstrapped by adding ``gamma V(final_obs)`` to that
+  step's reward (SB3 ``_update_info_buffer`` / ``collect_rollouts``), and every episode
+  end (termination or truncation) cuts the GAE recursion;
+* GAE(lambda); advantages normalised per minibatch; the policy loss clipped at
+  ``1 +- clip_eps``; SB3's value clipping (the prediction clipped around the old value,
+  ``loss = MSE(returns, clipped)``) when ``clip_value`` is set; entropy bonus; the
+  gradient's global norm clipped; Adam with ``eps``;
+* the learning rate linear in the training progress
+  (``lr_end + (lr_start - lr_end) * progress_remaining``), constant within an
+  iteration as SB3 updates it once per rollout.
+
+Shapes: ``[T, B]`` for time x envs in the rollout, ``[N]`` for flattened samples.
+Everything here is pure and jittable; :func:`make_iteration` builds one iteration
+(rollout of all envs, GAE, every epoch and minibatch) as a function of the training
+state, which the trainer scans over several iterations inside one ``jit``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from a4wd_jax.networks import gaussian_entropy, gaussian_log_prob
+from a4wd_jax.pytree import pytree_dataclass
+
+Identity = Callable[[Any], Any]
+
+
+def _identity(x):
+    return x
+
+
+@pytree_dataclass
+class Transition:
+    """One rollout step of every env, ``[B, ...]`` (``[T, B, ...]`` stacked)."""
+
+    obs: jax.Array  # [B, obs] observation the action was chosen on
+    action: jax.Array  # [B, A] raw Gaussian sample sent to the env
+    log_prob: jax.Array  # [B] log pi(action | obs) under the rollout policy
+    value: jax.Array  # [B] V(obs) under the rollout policy
+    reward: jax.Array  # [B] env reward, truncation bootstrap added
+    done: jax.Array  # [B] 1.0 where the episode ended (terminated or truncated)
+
+
+@pytree_dataclass
+class Batch:
+    """Flattened samples for the update, ``[N, ...]``."""
+
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    advantage: jax.Array
+    returns: jax.Array
+
+
+def learning_rate(env_steps: jax.Array, config) -> jax.Array:
+    """SB3-style linear schedule from ``lr_start`` to ``lr_end`` over ``lr_horizon``.
+
+    Args:
+      env_steps: env steps done before the current iteration.
+      config: needs ``lr_start``, ``lr_end``, ``lr_horizon``.
+    """
+    remaining = jnp.clip(1.0 - env_steps / config.lr_horizon, 0.0, 1.0)
+    return config.lr_end + (config.lr_start - config.lr_end) * remaining
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+    """Global-norm clipping, then Adam whose rate follows :func:`learning_rate`.
+
+    The optimizer's step count is turned into env steps done before the current
+    iteration, so the rate is constant within an iteration (SB3).
+    """
+    updates_per_iteration = config.num_epochs * config.num_minibatches
+
+    def schedule(count):
+        iterations_done = count // updates_per_iteration
+        return learning_rate(iterations_done * config.batch_size, config)
+
+    return optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.adam(schedule, eps=config.adam_eps),
+    )
+
+
+def bootstrap_truncation(
+    reward: jax.Array,
+    truncated: jax.Array,
+    final_value: jax.Array,
+    gamma: float,
+) -> jax.Array:
+    """SB3's truncation bootstrap: ``r + gamma V(final_obs)`` where truncated."""
+    return reward + gamma * final_value * truncated
+
+
+def compute_gae(
+    reward: jax.Array,
+    value: jax.Array,
+    done: jax.Array,
+    last_value: jax.Array,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[jax.Array, jax.Array]:
+    """Generalised advantage estimation (SB3 ``compute_returns_and_advantage``).
+
+    ``delta_t = r_t + gamma V_{t+1} (1 - done_t) - V_t``,
+    ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``, returns ``A + V``.
+
+    Args:
+      reward: [T, B] rewards (truncation bootstrap already added).
+      value: [T, B] V(obs_t).
+      done: [T, B] 1.0 where step t ended its episode.
+      last_value: [B] V of the observation after the last step.
+      gamma: discount. gae_lambda: GAE lambda.
+
+    Returns:
+      (advantage, returns): [T, B] each.
+    """
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    not_done = 1.0 - done
+    delta = reward + gamma * next_value * not_done - value
+
+    def body(adv_next, x):
+        delta_t, not_done_t = x
+        adv = delta_t + gamma * gae_lambda * not_done_t * adv_next
+        return adv, adv
+
+    _, advantage = jax.lax.scan(
+        body, jnp.zeros_like(last_value), (delta, not_done), reverse=True
+    )
+    return advantage, advantage + value
+
+
+def policy_loss(ratio: jax.Array, advantage: jax.Array, clip_eps: float) -> jax.Array:
+    """Clipped surrogate: ``-mean(min(ratio A, clip(ratio, 1 -+ eps) A))``."""
+    clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+    return -jnp.mean(jnp.minimum(ratio * advantage, clipped * advantage))
+
+
+def value_loss(
+    value: jax.Array, old_value: jax.Array, returns: jax.Array, clip_value
+) -> jax.Array:
+    """SB3's value loss: ``MSE(returns, V)`` with V clipped around the old value.
+
+    Args:
+      value: [N] new predictions. old_value: [N] rollout predictions.
+      returns: [N] GAE returns. clip_value: float or None (no clipping).
+    """
+    if clip_value is not None:
+        value = old_value + jnp.clip(value - old_value, -clip_value, clip_value)
+    return jnp.mean((returns - value) ** 2)
+
+
+def normalize(advantage: jax.Array) -> jax.Array:
+    """Per-minibatch normalisation, SB3: ``(A - mean) / (std + 1e-8)``."""
+    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+
+
+def loss_fn(params, apply_fn, batch: Batch, config) -> tuple[jax.Array, dict]:
+    """Total PPO loss of a minibatch and its terms.
+
+    ``loss = policy + vf_coef * value - ent_coef * entropy`` (SB3).
+    """
+    mean, log_std, value = apply_fn(params, batch.obs)
+    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    ratio = jnp.exp(log_prob - batch.log_prob)
+    advantage = batch.advantage
+    if config.normalize_advantage:
+        advantage = normalize(advantage)
+    pg = policy_loss(ratio, advantage, config.clip_eps)
+    vf = value_loss(value, batch.value, batch.returns, config.clip_value)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    loss = pg + config.vf_coef * vf - config.ent_coef * entropy
+    metrics = {
+        "loss": loss,
+        "policy_loss": pg,
+        "value_loss": vf,
+        "entropy": entropy,
+        "approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
+        "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > config.clip_eps),
+    }
+    return loss, metrics
+
+
+def minibatch_step(params, opt_state, batch: Batch, apply_fn, optimizer, config):
+    """One gradient step on a minibatch. Returns (params, opt_state, metrics)."""
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(params, apply_fn, batch, config)
+    metrics["grad_norm"] = optax.global_norm(grads)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, metrics
+
+
+def epoch(
+    params, opt_state, data: Batch, key, apply_fn, optimizer, config, shard=_identity
+):
+    """One pass over the data in shuffled minibatches (``lax.scan``).
+
+    Args:
+      data: [N, ...] flattened samples, N = batch_size.
+      key: shuffling key.
+      shard: applied to each minibatch (a sharding constraint on multi-device runs).
+
+    Returns:
+      (params, opt_state, metrics averaged over the minibatches).
+    """
+    n_mb, mb = config.num_minibatches, config.minibatch_size
+    perm = jax.random.permutation(key, config.batch_size)[: n_mb * mb]
+    minibatches = jax.tree_util.tree_map(
+        lambda x: x[perm].reshape((n_mb, mb) + x.shape[1:]), data
+    )
+
+    def body(carry, batch):
+        p, o = carry
+        p, o, m = minibatch_step(p, o, shard(batch), apply_fn, optimizer, config)
+        return (p, o), m
+
+    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), minibatches)
+    return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+
+def update(
+    params, opt_state, data: Batch, key, apply_fn, optimizer, config, shard=_identity
+):
+    """``num_epochs`` epochs over the rollout. Returns (params, opt_state, metrics)."""
+
+    def body(carry, k):
+        p, o = carry
+        p, o, m = epoch(p, o, data, k, apply_fn, optimizer, config, shard)
+        return (p, o), m
+
+    keys = jax.random.split(key, config.num_epochs)
+    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), keys)
+    return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+
+@pytree_dataclass
+class TrainState:
+    """Everything a resumed run needs: learner, envs, RNG and counters."""
+
+    params: Any
+    opt_state: Any
+    env_state: Any  # the batched, auto-resetting env's State
+    key: jax.Array
+    env_steps: jax.Array  # int, env steps done
+    iteration: jax.Array  # int, iterations done
+
+
+def _episode_stats(state, done) -> dict:
+    """Sums over the envs that finished an episode this step."""
+    lap = state.info["telemetry"]["lap_time"]
+    ep = state.info.get("episode_metrics", {})
+    ret = ep.get("return", jnp.zeros_like(done))
+    finished = done * jnp.isfinite(lap)
+    return {
+        "episodes": jnp.sum(done),
+        "episode_return": jnp.sum(done * ret),
+        "laps": jnp.sum(finished),
+        "lap_time_sum": jnp.sum(jnp.where(finished > 0, lap, 0.0)),
+        "lap_time_min": jnp.min(jnp.where(finished > 0, lap, jnp.inf)),
+    }
+
+
+def rollout(env, apply_fn, params, env_state, key, config, shard=_identity):
+    """``rollout_steps`` steps of every env with Gaussian samples (``lax.scan``).
+
+    Returns:
+      (env_state, transitions [T, B], last_value [B], episode statistics summed over
+      the rollout).
+    """
+
+    def body(state, k):
+        mean, log_std, value = apply_fn(params, state.obs)
+        noise = jax.random.normal(k, mean.shape, mean.dtype)
+        action = mean + jnp.exp(log_std) * noise
+        log_prob = gaussian_log_prob(action, mean, log_std)
+        nxt = shard(env.step(state, action))
+        truncated = nxt.info["truncation"] * nxt.done
+        # V(final_obs) only matters on truncated steps: skip the forward pass otherwise.
+        final_value = jax.lax.cond(
+            jnp.any(truncated > 0),
+            lambda: apply_fn(params, nxt.info["final_obs"])[2],
+            lambda: jnp.zeros_like(value),
+        )
+        reward = config.reward_scale * nxt.reward
+        reward = bootstrap_truncation(reward, truncated, final_value, config.gamma)
+        tr = Transition(state.obs, action, log_prob, value, reward, nxt.done)
+        return nxt, (tr, _episode_stats(nxt, nxt.done))
+
+    keys = jax.random.split(key, config.rollout_steps)
+    env_state, (transitions, stats) = jax.lax.scan(body, env_state, keys)
+    last_value = apply_fn(params, env_state.obs)[2]
+    stats = {
+        k: (jnp.min(v) if k.endswith("_min") else jnp.sum(v)) for k, v in stats.items()
+    }
+    return env_state, transitions, last_value, stats
+
+
+def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
+    """One PPO iteration as a pure function ``TrainState -> (TrainState, metrics)``."""
+
+    def iteration(ts: TrainState):
+        key, k_roll, k_upd = jax.random.split(ts.key, 3)
+        env_state, tr, last_value, stats = rollout(
+            env, apply_fn, ts.params, ts.env_state, k_roll, config, shard
+        )
+        advantage, returns = compute_gae(
+            tr.reward, tr.value, tr.done, last_value, config.gamma, config.gae_lambda
+        )
+        data = Batch(
+            obs=tr.obs,
+            action=tr.action,
+            log_prob=tr.log_prob,
+            value=tr.value,
+            advantage=advantage,
+            returns=returns,
+        )
+        data = jax.tree_util.tree_map(
+            lambda x: x.reshape((config.batch_size,) + x.shape[2:]), data
+        )
+        params, opt_state, metrics = update(
+            ts.params, ts.opt_state, data, k_upd, apply_fn, optimizer, config, shard
+        )
+        metrics = {
+            **metrics,
+            **stats,
+            "learning_rate": learning_rate(ts.env_steps, config),
+            "reward_mean": jnp.mean(tr.reward) / config.reward_scale,
+            "value_mean": jnp.mean(tr.value),
+            "log_std_mean": jnp.mean(params["params"]["log_std"]),
+        }
+        new = TrainState(
+            params=params,
+            opt_state=opt_state,
+            env_state=env_state,
+            key=key,
+            env_steps=ts.env_steps + config.batch_size,
+            iteration=ts.iteration + 1,
+        )
+        return new, metrics
+
+    return iteration
+
+
+def stagger(env, apply_fn, params, env_state, key, steps: int, shard=_identity):
+    """Desynchronise the envs before training (SPEC §5).
+
+    Every env runs the initial policy (sampled actions); env ``i`` only starts moving
+    after a random offset ``o_i ~ U{0, ..., steps - 1}`` and is held before it, so
+    after ``steps`` steps the envs are spread over ``steps`` different moments of
+    their episodes (auto-reset keeps them going) instead of all standing on the start
+    line together.
+    """
+    if steps <= 0:
+        return env_state
+    n = env_state.obs.shape[0]
+    k_off, k_act = jax.random.split(key)
+    offset = jax.random.randint(k_off, (n,), 0, steps)
+
+    def body(state, x):
+        t, k = x
+        mean, log_std, _ = apply_fn(params, state.obs)
+        action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+        nxt = shard(env.step(state, action))
+        move = t >= offset
+
+        def pick(a, b):
+            if not hasattr(a, "shape") or a.ndim == 0 or a.shape[0] != n:
+                return a
+            m = move.reshape((n,) + (1,) * (a.ndim - 1))
+            return jnp.where(m, a, b)
+
+        return jax.tree_util.tree_map(pick, nxt, state), None
+
+    xs = (jnp.arange(steps), jax.random.split(k_act, steps))
+    env_state, _ = jax.lax.scan(body, env_state, xs)
+    return env_state
