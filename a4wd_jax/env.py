@@ -635,7 +635,8 @@ def step(
         obs=obs,
         reward=_f32(reward),
         done=_f32(terminated | truncated),
-        metrics={k: _f32(v) for k, v in metrics.items()},
+        # Keys wrappers added (brax's EvalWrapper adds "reward") are carried over.
+        metrics={**state.metrics, **{k: _f32(v) for k, v in metrics.items()}},
         info=info,
     )
 

@@ -463,9 +463,18 @@ def test_env_interface(env):
     assert any(x is env.track.x for x in leaves)
 
 
+def _device_put_replicated(x, devices):
+    """jax < 0.10's ``device_put_replicated``, which brax 0.14.2's PPO still calls."""
+    return jax.tree_util.tree_map(lambda a: jnp.stack([a] * len(devices)), x)
+
+
 @pytest.mark.slow
-def test_brax_ppo_trains_on_the_env():
+def test_brax_ppo_trains_on_the_env(monkeypatch):
     import functools
+
+    monkeypatch.setattr(
+        jax, "device_put_replicated", _device_put_replicated, raising=False
+    )
 
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
