@@ -1,0 +1,96 @@
+"""Our wrappers: vmap, per-episode sums, fresh auto-reset keeping final_obs."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from a4wd_jax import env as E  # noqa: N812
+from a4wd_jax import wrappers as W  # noqa: N812
+
+N = 4
+DRIVE = jnp.tile(jnp.array([0.0, 0.5, 0.5, 0.5, 0.5]), (N, 1))
+
+
+@pytest.fixture(scope="module")
+def batched():
+    # Random starts, time limit 0.25 s = 5 agent steps.
+    env = W.wrap(E.make_env(start="random", time_limit=0.25), N)
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def test_vmap_reset_shapes(batched):
+    env, reset, _ = batched
+    st = reset(jax.random.PRNGKey(0))
+    assert st.obs.shape == (N, 28)
+    assert st.reward.shape == (N,)
+    assert st.info["rng"].shape == (N, 2)
+    assert st.info["final_obs"].shape == (N, 28)
+    # Each env got its own key: different random starts.
+    assert len(set(np.asarray(st.pipeline_state.s).tolist())) == N
+
+
+def test_auto_reset_fresh_with_final_obs(batched):
+    _, reset, step = batched
+    st = reset(jax.random.PRNGKey(0))
+    s_first = np.asarray(st.pipeline_state.s)
+    rewards = []
+    for _ in range(4):
+        st = step(st, DRIVE)
+        rewards.append(np.asarray(st.reward))
+        assert not np.any(np.asarray(st.done))
+    pre_obs = np.asarray(st.obs)
+    st = step(st, DRIVE)
+    rewards.append(np.asarray(st.reward))
+    np.testing.assert_array_equal(np.asarray(st.done), np.ones(N))
+    np.testing.assert_array_equal(np.asarray(st.info["truncation"]), np.ones(N))
+    ps = st.pipeline_state
+    # A new episode: counters back to 0, new random starts (not the cached first).
+    np.testing.assert_array_equal(np.asarray(ps.steps), np.zeros(N))
+    np.testing.assert_array_equal(np.asarray(ps.distance), np.zeros(N))
+    assert not np.allclose(np.asarray(ps.s), s_first)
+    # final_obs is the finished episode's last observation, obs the new first one.
+    final = np.asarray(st.info["final_obs"])
+    assert not np.allclose(final, np.asarray(st.obs))
+    assert np.all(np.abs(final - pre_obs)[:, 23] < 0.01)  # vx moves < 3 m/s in 0.05 s
+    # Episode sums at the done step: 5 steps and the sum of the 5 rewards.
+    em = st.info["episode_metrics"]
+    np.testing.assert_array_equal(np.asarray(em["length"]), np.full(N, 5.0))
+    np.testing.assert_allclose(
+        np.asarray(em["return"]), np.sum(rewards, axis=0), rtol=1e-5
+    )
+    # ... and they restart on the next step.
+    st = step(st, DRIVE)
+    np.testing.assert_array_equal(
+        np.asarray(st.info["episode_metrics"]["length"]), np.ones(N)
+    )
+    np.testing.assert_array_equal(np.asarray(st.pipeline_state.steps), np.ones(N))
+
+
+def test_only_finished_envs_reset(batched):
+    _, reset, step = batched
+    st = reset(jax.random.PRNGKey(1))
+    # Turn env 0 around (cos(angle) < 0): it terminates on the first step.
+    ps = st.pipeline_state
+    car = ps.car.replace(yaw=ps.car.yaw.at[0].add(math.pi))
+    st = st.replace(
+        pipeline_state=ps.replace(car=car, angle=ps.angle.at[0].add(math.pi))
+    )
+    nxt = step(st, DRIVE)
+    np.testing.assert_array_equal(np.asarray(nxt.done), [1.0, 0.0, 0.0, 0.0])
+    assert float(nxt.metrics["term_turned_back"][0]) == 1.0
+    np.testing.assert_array_equal(np.asarray(nxt.pipeline_state.steps), [0, 1, 1, 1])
+    obs, final = np.asarray(nxt.obs), np.asarray(nxt.info["final_obs"])
+    np.testing.assert_array_equal(final[1:], obs[1:])
+    assert not np.allclose(final[0], obs[0])
+
+
+def test_reset_is_deterministic(batched):
+    _, reset, step = batched
+    a = step(reset(jax.random.PRNGKey(5)), DRIVE)
+    b = step(reset(jax.random.PRNGKey(5)), DRIVE)
+    np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
