@@ -196,7 +196,7 @@ def loss_fn(params, apply_fn, batch: Batch, config) -> tuple[jax.Array, dict]:
 def minibatch_step(params, opt_state, batch: Batch, apply_fn, optimizer, config):
     """One gradient step on a minibatch. Returns (params, opt_state, metrics)."""
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, apply_fn, batch, config)
-    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["grad_norm"] = optax.tree.norm(grads)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, metrics
 

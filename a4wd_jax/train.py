@@ -1,0 +1,570 @@
+"""Train the racing agent: ``python -m a4wd_jax.train --envs 2048``.
+
+The host loop around the compiled PPO iterations of :mod:`a4wd_jax.ppo`: it logs,
+evaluates and checkpoints between compiled calls. A run directory holds
+
+* ``config.json``: the full :class:`a4wd_jax.config.TrainConfig`;
+* ``metrics.csv``: one row per iteration (losses, rewards, explored and exploited lap
+  times, env steps/s);
+* ``tb/``: TensorBoard event files of the same scalars;
+* ``checkpoint.npz`` (+ ``checkpoint.json``): the whole training state (parameters,
+  optimizer, counters, RNG keys, env states), written atomically (a temporary file
+  renamed over the old one), so a crash leaves the last complete checkpoint;
+* ``evals/``: the telemetry of every deterministic evaluation lap (``.npz``).
+
+Ctrl-C saves a checkpoint and exits; ``--resume DIR`` continues bit for bit where the
+run stopped. A NaN in a loss or the parameters stops the run, names the iteration and
+keeps the last good checkpoint.
+
+Multi-device: the envs are sharded over ``jax.devices()`` along a 1-D mesh; the
+parameters are replicated and XLA averages the gradients (the global minibatch is the
+same as on one device). ``--distributed`` calls ``jax.distributed.initialize()`` first
+for several hosts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from a4wd_jax import ppo, wrappers
+from a4wd_jax.config import PRESETS, TrainConfig, preset
+from a4wd_jax.networks import ActorCritic
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss or parameters, bad checkpoint)."""
+
+
+# ------------------------------------------------------------------------------------
+# Construction
+
+
+def build_env(config: TrainConfig):
+    """The single env (for evaluation) and the batched auto-resetting one."""
+    from a4wd_jax.env import make_env
+
+    env = make_env(
+        car=config.car,
+        track=config.track,
+        skid_factor=config.skid_factor,
+        start=config.start,
+    )
+    return env, wrappers.wrap(env, config.num_envs)
+
+
+def build_model(config: TrainConfig, action_size: int) -> ActorCritic:
+    return ActorCritic(
+        action_size=action_size,
+        trunk=tuple(config.trunk),
+        value_layers=tuple(config.value_layers),
+        log_std_init=config.log_std_init,
+    )
+
+
+def _mesh():
+    return Mesh(np.asarray(jax.devices()), ("envs",))
+
+
+def make_shard(mesh: Mesh):
+    """Constrain every batch-leading array to be split over the mesh's devices."""
+    n = mesh.devices.size
+    if n == 1:
+        return lambda tree: tree
+    spec = NamedSharding(mesh, P("envs"))
+
+    def constrain(x):
+        if hasattr(x, "ndim") and x.ndim >= 1 and x.shape[0] % n == 0:
+            return jax.lax.with_sharding_constraint(x, spec)
+        return x
+
+    return lambda tree: jax.tree_util.tree_map(constrain, tree)
+
+
+class Trainer:
+    """Compiled pieces of one configuration: init, iterations, evaluation."""
+
+    def __init__(self, config: TrainConfig):
+        self.mesh = _mesh()
+        self.config = config.validate(self.mesh.devices.size)
+        self.env, self.batched_env = build_env(config)
+        self.model = build_model(config, self.env.action_size)
+        self.optimizer = ppo.make_optimizer(config)
+        self.shard = make_shard(self.mesh)
+        iteration = ppo.make_iteration(
+            self.batched_env, self.model.apply, self.optimizer, config, self.shard
+        )
+
+        def chunk(ts):
+            return jax.lax.scan(
+                lambda s, _: iteration(s), ts, None, length=config.iterations_per_call
+            )
+
+        self._chunk = jax.jit(chunk, donate_argnums=0)
+        self._init = jax.jit(self._init_state)
+        self._eval = jax.jit(self._eval_lap)
+
+    def _init_state(self, key):
+        config = self.config
+        k_param, k_env, k_stagger, k_train = jax.random.split(key, 4)
+        obs = jnp.zeros((1, self.env.observation_size))
+        params = self.model.init(k_param, obs)
+        env_state = self.shard(self.batched_env.reset(k_env))
+        env_state = ppo.stagger(
+            self.batched_env,
+            self.model.apply,
+            params,
+            env_state,
+            k_stagger,
+            config.stagger_steps,
+            self.shard,
+        )
+        return ppo.TrainState(
+            params=params,
+            opt_state=self.optimizer.init(params),
+            env_state=env_state,
+            key=k_train,
+            env_steps=jnp.asarray(0, jnp.int32),
+            iteration=jnp.asarray(0, jnp.int32),
+        )
+
+    def init(self, seed: int) -> ppo.TrainState:
+        return self._init(jax.random.PRNGKey(seed))
+
+    def run(self, ts: ppo.TrainState):
+        """``iterations_per_call`` iterations in one compiled call.
+
+        Returns (state, metrics: dict of [iterations_per_call] arrays).
+        """
+        return self._chunk(ts)
+
+    def _eval_lap(self, params, key):
+        """A deterministic episode (the policy's mean action) of the single env."""
+        env = self.env
+        n = env.episode_length
+
+        def body(carry, _):
+            state, finished = carry
+            mean, _, _ = self.model.apply(params, state.obs)
+            nxt = env.step(state, mean)
+            nxt = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(finished, b, a), nxt, state
+            )
+            alive = ~finished
+            finished = finished | (nxt.done > 0)
+            return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive)
+
+        state = env.reset(key)
+        (_, _), (telemetry, metrics, alive) = jax.lax.scan(
+            body, (state, jnp.asarray(False)), None, length=n
+        )
+        return telemetry, metrics, alive
+
+    def evaluate(self, params, seed: int = 0) -> dict:
+        """Drive one deterministic lap; returns the telemetry and a summary."""
+        telemetry, metrics, alive = jax.device_get(
+            self._eval(params, jax.random.PRNGKey(seed))
+        )
+        keep = np.asarray(alive, bool)
+        telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
+        metrics = {k: np.asarray(v)[keep] for k, v in metrics.items()}
+        lap = telemetry["lap_time"][-1] if keep.any() else float("nan")
+        reasons = [k for k, v in metrics.items() if k.startswith("term_") and v[-1] > 0]
+        summary = {
+            "finished": bool(np.isfinite(lap)),
+            "lap_time": float(lap),
+            "distance": float(telemetry["episode_distance"][-1]) if keep.any() else 0.0,
+            "steps": int(keep.sum()),
+            "reason": reasons[0] if reasons else "time_limit",
+        }
+        return {"telemetry": telemetry, "summary": summary}
+
+
+# ------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def save_checkpoint(run_dir: Path, ts: ppo.TrainState, extra: dict) -> Path:
+    """Write the whole training state atomically (temporary file, then rename)."""
+    leaves = jax.tree_util.tree_leaves(ts)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        leaves = [multihost_utils.process_allgather(x, tiled=True) for x in leaves]
+    arrays = {
+        f"leaf_{i:05d}": np.asarray(jax.device_get(x)) for i, x in enumerate(leaves)
+    }
+    if jax.process_index() != 0:
+        return run_dir / "checkpoint.npz"
+    path = run_dir / "checkpoint.npz"
+    tmp = run_dir / "checkpoint.tmp.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    meta = {"num_leaves": len(arrays), **extra}
+    tmp_meta = run_dir / "checkpoint.tmp.json"
+    tmp_meta.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, path)
+    os.replace(tmp_meta, run_dir / "checkpoint.json")
+    return path
+
+
+def load_checkpoint(run_dir: Path, template: ppo.TrainState) -> tuple:
+    """Restore a state with the template's structure, shapes, dtypes and shardings."""
+    path = run_dir / "checkpoint.npz"
+    if not path.exists():
+        raise TrainingError(f"no checkpoint in {run_dir} (expected {path.name})")
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    with np.load(path) as data:
+        stored = [data[f"leaf_{i:05d}"] for i in range(len(data.files))]
+    if len(stored) != len(leaves):
+        raise TrainingError(
+            f"{path}: {len(stored)} arrays, the configuration needs {len(leaves)}"
+        )
+    restored = []
+    for i, (value, ref) in enumerate(zip(stored, leaves, strict=True)):
+        if value.shape != ref.shape or value.dtype != ref.dtype:
+            raise TrainingError(
+                f"{path}: array {i} is {value.dtype}{list(value.shape)}, "
+                f"expected {ref.dtype}{list(ref.shape)}"
+            )
+        restored.append(jax.device_put(value, ref.sharding))
+    meta = json.loads((run_dir / "checkpoint.json").read_text())
+    return jax.tree_util.tree_unflatten(treedef, restored), meta
+
+
+# ------------------------------------------------------------------------------------
+# Logging
+
+
+class MetricsLog:
+    """metrics.csv (appended on resume) and TensorBoard scalars."""
+
+    def __init__(self, run_dir: Path, keep_rows: int | None = None):
+        self.path = run_dir / "metrics.csv"
+        self.fields: list[str] | None = None
+        if keep_rows is not None and self.path.exists():
+            # On resume drop rows written after the checkpoint.
+            with open(self.path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            self.fields = list(rows[0].keys()) if rows else None
+            rows = [r for r in rows if int(r["iteration"]) <= keep_rows]
+            self._rewrite(rows)
+        self.tb = None
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "tb"))
+        except ImportError:  # pragma: no cover - tensorboardX is a dependency
+            pass
+
+    def _rewrite(self, rows):
+        if self.fields is None:
+            return
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=self.fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, self.path)
+
+    def write(self, row: dict) -> None:
+        if self.fields is None:
+            self.fields = list(row.keys())
+            with open(self.path, "w", newline="") as f:
+                csv.DictWriter(f, fieldnames=self.fields).writeheader()
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(
+                row
+            )
+        if self.tb is not None:
+            step = int(row["env_steps"])
+            for key, value in row.items():
+                if key in ("iteration", "env_steps"):
+                    continue
+                if isinstance(value, float | int) and math.isfinite(value):
+                    self.tb.add_scalar(key, value, step)
+            self.tb.flush()
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _finite(tree) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _row(config, it_metrics: dict, i: int, iteration: int, env_steps: int) -> dict:
+    m = {k: float(np.asarray(v)[i]) for k, v in it_metrics.items()}
+    laps = m.pop("laps")
+    lap_sum = m.pop("lap_time_sum")
+    episodes = m.pop("episodes")
+    ret = m.pop("episode_return")
+    return {
+        "iteration": iteration,
+        "env_steps": env_steps,
+        "episodes": episodes,
+        "episode_return_mean": ret / episodes if episodes else float("nan"),
+        "laps_explored": laps,
+        "lap_time_explored": lap_sum / laps if laps else float("nan"),
+        "lap_time_explored_best": m.pop("lap_time_min") if laps else float("nan"),
+        **m,
+    }
+
+
+# ------------------------------------------------------------------------------------
+# The run
+
+
+def train(
+    config: TrainConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after_iterations: int | None = None,
+    trainer: Trainer | None = None,
+) -> ppo.TrainState:
+    """Train until ``config.total_steps`` env steps; returns the final state.
+
+    Args:
+      config: the run's configuration (on resume, the one saved in ``run_dir``).
+      run_dir: the run directory (created if needed).
+      resume: continue from ``run_dir``'s checkpoint.
+      progress: show a progress bar.
+      stop_after_iterations: stop (with a checkpoint) after this many compiled calls,
+        as if interrupted; for tests.
+      trainer: a :class:`Trainer` of the same configuration to reuse (saves the
+        compilation).
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "evals").mkdir(exist_ok=True)
+    if trainer is None or trainer.config != config:
+        trainer = Trainer(config)
+    ts = trainer.init(config.seed)
+    exploited = {"lap_time_exploited": float("nan"), "eval_distance": float("nan")}
+    if resume:
+        ts, meta = load_checkpoint(run_dir, ts)
+        exploited.update(meta.get("exploited", {}))
+        log = MetricsLog(run_dir, keep_rows=int(meta["iteration"]))
+    else:
+        (run_dir / "config.json").write_text(config.to_json())
+        log = MetricsLog(run_dir)
+
+    def checkpoint(state):
+        return save_checkpoint(
+            run_dir,
+            state,
+            {
+                "iteration": int(state.iteration),
+                "env_steps": int(state.env_steps),
+                "exploited": exploited,
+            },
+        )
+
+    interrupted = {"flag": False}
+
+    def on_sigint(signum, frame):
+        interrupted["flag"] = True
+
+    old_handler = signal.signal(signal.SIGINT, on_sigint)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=config.total_steps,
+            initial=int(ts.env_steps),
+            unit="step",
+            unit_scale=True,
+            dynamic_ncols=True,
+            file=sys.stdout,
+        )
+    calls = 0
+    last_good = None
+    try:
+        while int(ts.env_steps) < config.total_steps:
+            steps_before = int(ts.env_steps)
+            t0 = time.perf_counter()
+            ts, metrics = trainer.run(ts)
+            jax.block_until_ready(ts)
+            dt = time.perf_counter() - t0
+            if not (_finite(metrics["loss"]) and _finite(ts.params)):
+                where = f"iteration {int(ts.iteration)} (env step {int(ts.env_steps)})"
+                raise TrainingError(
+                    f"non-finite loss or parameters at {where}; the last good "
+                    f"checkpoint is {last_good or 'not written yet'}"
+                )
+            n_iter = config.iterations_per_call
+            rate = n_iter * config.batch_size / dt
+            eval_due = steps_before // config.eval_every != int(ts.env_steps) // (
+                config.eval_every
+            )
+            if eval_due:
+                lap = trainer.evaluate(ts.params)
+                np.savez_compressed(
+                    run_dir / "evals" / f"step_{int(ts.env_steps):012d}.npz",
+                    **lap["telemetry"],
+                )
+                s = lap["summary"]
+                exploited = {
+                    "lap_time_exploited": s["lap_time"],
+                    "eval_distance": s["distance"],
+                }
+                with open(run_dir / "evals" / "summary.jsonl", "a") as f:
+                    f.write(json.dumps({"env_steps": int(ts.env_steps), **s}) + "\n")
+            first_iteration = int(ts.iteration) - n_iter
+            for i in range(n_iter):
+                row = _row(
+                    config,
+                    metrics,
+                    i,
+                    first_iteration + i + 1,
+                    steps_before + (i + 1) * config.batch_size,
+                )
+                row.update(env_steps_per_s=rate, wall_time=time.time(), **exploited)
+                log.write(row)
+            calls += 1
+            if int(ts.iteration) % config.checkpoint_every == 0:
+                last_good = checkpoint(ts)
+            if bar is not None:
+                bar.update(int(ts.env_steps) - steps_before)
+                bar.set_postfix(
+                    sps=f"{rate:,.0f}",
+                    ret=f"{row['episode_return_mean']:.0f}",
+                    lap_expl=f"{row['lap_time_explored_best']:.1f}",
+                    lap_expt=f"{exploited['lap_time_exploited']:.1f}",
+                    refresh=False,
+                )
+            if interrupted["flag"] or (
+                stop_after_iterations is not None and calls >= stop_after_iterations
+            ):
+                break
+        last_good = checkpoint(ts)
+        if interrupted["flag"]:
+            print(
+                f"\ninterrupted: checkpoint saved to {last_good}; resume with "
+                f"--resume {run_dir}"
+            )
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
+        if bar is not None:
+            bar.close()
+        log.close()
+    return ts
+
+
+# ------------------------------------------------------------------------------------
+# Command line
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m a4wd_jax.train",
+        description="Train PPO on the active or passive 4WD car (SB3 semantics, one "
+        "compiled loop). Any TrainConfig field can be set with --set FIELD=VALUE.",
+    )
+    p.add_argument("--envs", type=int, help="number of parallel envs")
+    p.add_argument("--car", choices=["active", "passive"])
+    p.add_argument(
+        "--track", help="shipped track name or a TORCS XML / TUMFTM CSV path"
+    )
+    p.add_argument("--preset", default="cpu", help=f"one of {sorted(PRESETS)}")
+    p.add_argument("--total-steps", type=int, help="env steps to train for")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", default=None, help="run directory (default runs/<time>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--eval-every", type=int, help="env steps between evaluation laps")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field (JSON value), e.g. --set gamma=0.99",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() (several hosts)",
+    )
+    return p
+
+
+def config_from_args(args) -> TrainConfig:
+    overrides = {}
+    for flag, name in (
+        ("envs", "num_envs"),
+        ("car", "car"),
+        ("track", "track"),
+        ("total_steps", "total_steps"),
+        ("seed", "seed"),
+        ("eval_every", "eval_every"),
+    ):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides[name] = value
+    for item in args.set:
+        if "=" not in item:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        name, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        if isinstance(value, list):
+            value = tuple(value)
+        overrides[name.strip().replace("-", "_")] = value
+    return preset(args.preset, **overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.distributed:
+            jax.distributed.initialize()
+        if args.resume:
+            run_dir = Path(args.resume)
+            cfg_path = run_dir / "config.json"
+            if not cfg_path.exists():
+                raise TrainingError(f"--resume {run_dir}: no config.json there")
+            config = TrainConfig.from_json(cfg_path.read_text())
+            if args.total_steps is not None:
+                config = dataclasses.replace(config, total_steps=args.total_steps)
+        else:
+            config = config_from_args(args)
+            run_dir = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+        config.validate(len(jax.devices()))
+        from a4wd_jax.track import TrackError
+
+        try:
+            ts = train(
+                config, run_dir, resume=bool(args.resume), progress=not args.no_progress
+            )
+        except TrackError as e:
+            raise ValueError(str(e)) from None
+    except (ValueError, TrainingError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"done: {int(ts.env_steps)} env steps, run directory {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
