@@ -38,6 +38,8 @@ class TrainConfig:
     track: str = "brondehach"  # shipped name or a path to a TORCS XML / TUMFTM CSV
     skid_factor: float = 0.0  # [-] TORCS tyre skid factor (0 = "pro")
     start: str = "standing"  # env start: "standing" | "random"
+    finish_distance: float = 3900.0  # [m] episode distance of the finish (paper)
+    time_limit: float = 150.0  # [s] episode time limit (truncation)
     # Rollout.
     num_envs: int = 2048
     rollout_steps: int = 16  # agent steps per env per iteration

@@ -15,7 +15,9 @@ with the road half widths and, per side, the border (curb or grass edge), the si
   mean radius overestimates brondehach by 80 m; this rule gives TORCS's 3919.31 m.)
   Side widths vary linearly along a segment, border widths and surfaces are per
   segment, and every unset value is inherited from the previous segment, then from
-  `Main Track`, as in TORCS. A `fence` barrier has no width, a `wall` has its own.
+  `Main Track`, as in TORCS. A `fence` barrier has no width, a `wall` has its own. A
+  border of style `wall` (brondehach's pit wall) is a wall at the road's edge: its
+  border and the side beyond it get zero width, so the barrier face is the road edge.
   Elevation, banking and the pit lane are ignored: the model is planar.
 - TUMFTM race-track database CSV (``x_m, y_m, w_tr_right_m, w_tr_left_m``): a periodic
   cubic spline through the points gives heading and curvature; the CSV has no border,
@@ -459,7 +461,7 @@ def read_torcs(path: str | Path) -> TorcsBuild:
 
     sides = ("Left", "Right")
     side_mat, side_end, border_w, border_mat = {}, {}, {}, {}
-    barrier_style, barrier_w = {}, {}
+    barrier_style, barrier_w, border_style = {}, {}, {}
     for sd in sides:
         sec = main.sub(f"{sd} Side") or _Section("")
         side_mat[sd] = sec.str("surface", "grass")
@@ -467,6 +469,7 @@ def read_torcs(path: str | Path) -> TorcsBuild:
         sec = main.sub(f"{sd} Border") or _Section("")
         border_mat[sd] = sec.str("surface", "grass")
         border_w[sd] = sec.num("width", 0.0, src)
+        border_style[sd] = sec.str("style", "plan")
         sec = main.sub(f"{sd} Barrier") or _Section("")
         barrier_style[sd] = sec.str("style", "fence")
         barrier_w[sd] = (
@@ -526,6 +529,7 @@ def read_torcs(path: str | Path) -> TorcsBuild:
             sec = seg.sub(f"{sd} Border") or _Section("")
             border_w[sd] = sec.num("width", border_w[sd], src)
             border_mat[sd] = sec.str("surface", border_mat[sd])
+            border_style[sd] = sec.str("style", border_style[sd])
             sec = seg.sub(f"{sd} Barrier") or _Section("")
             barrier_style[sd] = sec.str("style", barrier_style[sd])
             if barrier_style[sd] == "fence":
@@ -534,6 +538,13 @@ def read_torcs(path: str | Path) -> TorcsBuild:
                 barrier_w[sd] = sec.num("width", barrier_w[sd], src)
             if min(sw[sd], ew[sd], border_w[sd]) < 0.0:
                 raise TrackError(f"{where}: negative side or border width")
+
+        # A border of style "wall" (brondehach's pit wall) is a wall at the road's
+        # edge, as TORCS collides with it: nothing beyond it can be driven on.
+        wall = {sd: border_style[sd] == "wall" for sd in sides}
+        eff_border = {sd: 0.0 if wall[sd] else border_w[sd] for sd in sides}
+        sw = {sd: 0.0 if wall[sd] else sw[sd] for sd in sides}
+        ew = {sd: 0.0 if wall[sd] else ew[sd] for sd in sides}
 
         sign = {"str": 0.0, "lft": 1.0, "rgt": -1.0}[kind]
         r = radius
@@ -550,7 +561,7 @@ def read_torcs(path: str | Path) -> TorcsBuild:
                     length=cur_len,
                     curvature=curv,
                     width=(wi2, wi2),
-                    border=(border_w["Left"], border_w["Right"]),
+                    border=(eff_border["Left"], eff_border["Right"]),
                     side_start=tuple(
                         sw[sd] + k * (ew[sd] - sw[sd]) / steps for sd in sides
                     ),

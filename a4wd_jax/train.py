@@ -63,6 +63,8 @@ def build_env(config: TrainConfig):
         track=config.track,
         skid_factor=config.skid_factor,
         start=config.start,
+        finish_distance=config.finish_distance,
+        time_limit=config.time_limit,
     )
     return env, wrappers.wrap(env, config.num_envs)
 
@@ -316,6 +318,7 @@ def _row(config, it_metrics: dict, i: int, iteration: int, env_steps: int) -> di
     lap_sum = m.pop("lap_time_sum")
     episodes = m.pop("episodes")
     ret = m.pop("episode_return")
+    best = m.pop("lap_time_min")
     return {
         "iteration": iteration,
         "env_steps": env_steps,
@@ -323,7 +326,7 @@ def _row(config, it_metrics: dict, i: int, iteration: int, env_steps: int) -> di
         "episode_return_mean": ret / episodes if episodes else float("nan"),
         "laps_explored": laps,
         "lap_time_explored": lap_sum / laps if laps else float("nan"),
-        "lap_time_explored_best": m.pop("lap_time_min") if laps else float("nan"),
+        "lap_time_explored_best": best if laps else float("nan"),
         **m,
     }
 

@@ -215,3 +215,17 @@ def test_project_gradients_are_finite():
     # Straight start: ds/dx = 1, dd/dy = 1 on the centre line.
     gs = jax.grad(lambda x: tk.project(trk, x, trk.y[5], 5.0)[0])(trk.x[5] + 0.3)
     assert float(gs) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_brondehach_pit_wall_is_a_barrier_and_every_drivable_surface_grips():
+    # The last ~180 m (pit straight) have a right border of style "wall" (2 m high,
+    # surface armco, friction 0): TORCS collides with it, so the barrier face is the
+    # road edge there, and every surface a wheel can reach has friction > 0.
+    t = tk.to_numpy(tk.load("brondehach"))
+    at_wall = t["barrier_right"] <= t["width_right"] + 1e-6
+    assert 150 < at_wall.sum() < 250
+    assert np.all(t["s"][at_wall] > 3600.0)
+    for side in ("left", "right"):
+        assert np.all(t[f"friction_border_{side}"][t[f"border_{side}"] > 0] > 0.5)
+        assert np.all(t[f"friction_side_{side}"][t[f"side_{side}"] > 0] > 0.5)
+        assert np.all(t["friction_road"] > 1.0)

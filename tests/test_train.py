@@ -1,0 +1,186 @@
+"""The trainer end to end: learning, resume, NaN stop, devices, command line."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from a4wd_jax import config as cfg
+from a4wd_jax import track as trk
+from a4wd_jax import train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def oval(tmp_path_factory) -> str:
+    """A short simple track: a 100 m x 30 m-radius oval, 12 m wide (388 m)."""
+    path = tmp_path_factory.mktemp("tracks") / "oval"
+    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
+    return str(path.with_suffix(".npz"))
+
+
+def tiny(oval, **changes) -> cfg.TrainConfig:
+    return cfg.preset(
+        "tiny", track=oval, finish_distance=300.0, time_limit=20.0, **changes
+    )
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_run_learns_to_drive(oval, tmp_path):
+    config = tiny(
+        oval,
+        num_envs=32,
+        rollout_steps=16,
+        minibatch_size=128,
+        total_steps=512 * 40,
+        eval_every=512 * 40,
+        stagger_steps=16,
+    )
+    train.train(config, tmp_path, progress=False)
+    rows = _rows(tmp_path)
+    reward = np.array([float(r["reward_mean"]) for r in rows])
+    # The initial policy (zero mean, unit noise) barely moves and pays the action
+    # penalty: about -0.1 per step. A policy that drives forward earns metres.
+    first, last = reward[:5].mean(), reward[-5:].mean()
+    assert last > first + 0.3, (first, last)
+    assert (tmp_path / "config.json").exists()
+    assert list((tmp_path / "evals").glob("step_*.npz"))
+    assert list((tmp_path / "tb").iterdir())
+
+
+def test_resume_continues_bit_for_bit(oval, tmp_path):
+    config = tiny(oval, total_steps=128 * 6, checkpoint_every=2, eval_every=128 * 3)
+    trainer = train.Trainer(config)
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    a = train.train(config, whole, progress=False, trainer=trainer)
+    train.train(config, split, progress=False, trainer=trainer, stop_after_iterations=3)
+    assert int(np.load(split / "checkpoint.npz")["leaf_00000"].size) >= 0
+    b = train.train(config, split, resume=True, progress=False, trainer=trainer)
+    for x, y in zip(
+        jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    skip = {"wall_time", "env_steps_per_s"}
+    ra, rb = _rows(whole), _rows(split)
+    assert len(ra) == len(rb) == 6
+    for x, y in zip(ra, rb, strict=True):
+        assert {k: v for k, v in x.items() if k not in skip} == {
+            k: v for k, v in y.items() if k not in skip
+        }
+
+
+def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(oval, tmp_path):
+    config = tiny(oval, total_steps=128 * 6, checkpoint_every=1, eval_every=10**6)
+
+    class Poisoned(train.Trainer):
+        calls = 0
+
+        def run(self, ts):
+            ts, metrics = super().run(ts)
+            Poisoned.calls += 1
+            if Poisoned.calls == 3:
+                ts = ts.replace(
+                    params=jax.tree_util.tree_map(lambda p: p * np.nan, ts.params)
+                )
+            return ts, metrics
+
+    with pytest.raises(train.TrainingError, match="iteration 3"):
+        train.train(config, tmp_path, progress=False, trainer=Poisoned(config))
+    meta = (tmp_path / "checkpoint.json").read_text()
+    assert '"iteration": 2' in meta
+
+
+_DEVICE_SCRIPT = """
+import sys, numpy as np, jax
+from a4wd_jax import config as cfg, train
+c = cfg.preset("tiny", track=sys.argv[1], finish_distance=300.0, time_limit=20.0)
+t = train.Trainer(c)
+ts, _ = t.run(t.init(0))
+leaves = jax.tree_util.tree_leaves(jax.device_get(ts.params))
+np.savez(sys.argv[2], *leaves)
+print(len(jax.devices()))
+"""
+
+
+@pytest.mark.slow
+def test_two_devices_match_one(oval, tmp_path):
+    out = {}
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        path = tmp_path / f"params{n}.npz"
+        res = subprocess.run(
+            [sys.executable, "-c", _DEVICE_SCRIPT, oval, str(path)],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert res.stdout.strip().splitlines()[-1] == str(n)
+        with np.load(path) as z:
+            out[n] = [z[k] for k in sorted(z.files, key=lambda s: int(s[4:]))]
+    for a, b in zip(out[1], out[2], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def _cli(*args, cwd=REPO):
+    return subprocess.run(
+        [sys.executable, "-m", "a4wd_jax.train", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    )
+
+
+def test_cli_help_and_errors(tmp_path):
+    assert _cli("--help").returncode == 0
+    for args, message in (
+        (("--envs", "0"), "num_envs"),
+        (("--track", str(tmp_path / "nowhere.xml")), "nowhere.xml"),
+        (("--preset", "huge"), "unknown preset"),
+        (("--resume", str(tmp_path)), "config.json"),
+    ):
+        res = _cli(*args, "--out", str(tmp_path / "run"))
+        assert res.returncode == 2, (args, res.stderr[-1000:])
+        lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+        assert len(lines) == 1 and message in lines[0], res.stderr[-1000:]
+        assert "Traceback" not in res.stderr
+
+
+@pytest.mark.slow
+def test_cli_tiny_run_writes_its_run_directory(oval, tmp_path):
+    run = tmp_path / "run"
+    res = _cli(
+        "--preset",
+        "tiny",
+        "--track",
+        oval,
+        "--out",
+        str(run),
+        "--no-progress",
+        "--total-steps",
+        "256",
+        "--set",
+        "finish_distance=300",
+        "--set",
+        "time_limit=20",
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    for name in ("config.json", "metrics.csv", "checkpoint.npz", "checkpoint.json"):
+        assert (run / name).exists(), name
+    assert len(_rows(run)) == 2
+    saved = cfg.TrainConfig.from_json((run / "config.json").read_text())
+    assert saved == dataclasses.replace(saved, total_steps=256, track=oval)
