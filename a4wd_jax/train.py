@@ -156,25 +156,11 @@ class Trainer:
 
     def _eval_lap(self, params, key):
         """A deterministic episode (the policy's mean action) of the single env."""
-        env = self.env
-        n = env.episode_length
 
-        def body(carry, _):
-            state, finished = carry
-            mean, _, _ = self.model.apply(params, state.obs)
-            nxt = env.step(state, mean)
-            nxt = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(finished, b, a), nxt, state
-            )
-            alive = ~finished
-            finished = finished | (nxt.done > 0)
-            return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive)
+        def act(state):
+            return self.model.apply(params, state.obs)[0]
 
-        state = env.reset(key)
-        (_, _), (telemetry, metrics, alive) = jax.lax.scan(
-            body, (state, jnp.asarray(False)), None, length=n
-        )
-        return telemetry, metrics, alive
+        return wrappers.run_episode(self.env, act, key)
 
     def evaluate(self, params, seed: int = 0) -> dict:
         """Drive one deterministic lap; returns the telemetry and a summary."""

@@ -154,3 +154,36 @@ def wrap(env: Env, num_envs: int) -> Wrapper:
     ``reset(key)`` then gives ``num_envs`` envs; ``step(state, actions [num_envs, A])``.
     """
     return AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))
+
+
+def run_episode(env: Env, act, key: jax.Array, max_steps: int | None = None):
+    """One episode of a single (unbatched) env under a policy, in one ``lax.scan``.
+
+    The scan runs ``max_steps`` (default ``env.episode_length``) steps; after the step
+    that ends the episode the state is held, and ``alive`` marks the steps that count.
+
+    Args:
+      env: the env of one car (no auto-reset).
+      act: ``state -> action``, e.g. a deterministic policy or a scripted driver.
+      key: reset key.
+      max_steps: static scan length.
+
+    Returns:
+      (telemetry, metrics, alive): ``info["telemetry"]`` and ``metrics`` stacked over
+      the steps ([T, ...]) and [T] bool, True up to and including the last step.
+    """
+    n = env.episode_length if max_steps is None else max_steps
+
+    def body(carry, _):
+        state, finished = carry
+        nxt = env.step(state, act(state))
+        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(finished, b, a), nxt, state)
+        alive = ~finished
+        finished = finished | (nxt.done > 0)
+        return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive)
+
+    state = env.reset(key)
+    _, (telemetry, metrics, alive) = jax.lax.scan(
+        body, (state, jnp.asarray(False)), None, length=n
+    )
+    return telemetry, metrics, alive
