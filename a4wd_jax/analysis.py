@@ -1,0 +1,490 @@
+"""Lap analysis on telemetry (SPEC §4.2, §6): g-g points, envelopes, turns and phases.
+
+Pure numpy functions on a telemetry dict (the env's ``info["telemetry"]`` keys, one
+row per agent step, per-wheel arrays ``[..., 4]`` in the order FL, FR, RL, RR), so that
+they work on the output of :mod:`a4wd_jax.evaluate`, the training run's ``evals/`` and
+the scripted laps alike.
+
+**Combined g** is ``sqrt(a_x^2 + a_y^2) / g`` with ``a_x``, ``a_y`` the car-frame
+specific forces (what an accelerometer reads; SPEC §4.2), ``g = 9.81 m/s^2``. The
+**GG envelope** is the largest combined g in each of ``bins`` equal direction bins of
+the acceleration vector (direction ``atan2(a_x, a_y)``: 0 = pure left, +90 deg = pure
+drive, -90 deg = pure braking); its area is that of the polygon through the bin
+maxima (a bin without samples contributes the origin), in g^2.
+
+**Turns of brondehach** (:data:`BRONDEHACH_TURNS`), numbered as the paper numbers them
+(SPEC §6). Procedure, run once and frozen here:
+
+1. :func:`detect_corners` with its defaults (curvature smoothed over 30 m, turning
+   where ``|k| > 1/250 1/m``, same-direction regions less than 40 m apart merged, at
+   least 0.35 rad of heading change) finds 13 curvature regions on the shipped track
+   (3919.3 m), ``(start, end)`` in m: 146-361 R, 551-677 R, 760-903 L, 1152-1325 L,
+   1959-2123 R, 2319-2382 R, 2446-2495 R, 2600-2659 R, 2729-2764 R, 2797-2866 R,
+   2951-3043 L, 3408-3556 R, 3609-3730 R.
+2. They are grouped into the corners of the Brands Hatch GP circuit in driving order
+   (clockwise): Paddock Hill Bend (T1, the fast right-hander, 146-361 m, SPEC's
+   "~180-300 m"), Druids (T2, the slow hairpin, 3.1 rad at 27 m radius, entered from
+   the braking zone near 520 m), Graham Hill Bend (T3, left, two apexes), Surtees (T4,
+   left), Hawthorn (T5), Westfield (T6, two apexes 64 m apart), Dingle Dell and Sheene
+   Curve (T7, three right-hand regions with a short left kink), Stirling's (T8, left),
+   Clearways (the second-to-last corner, label ``SL``) and Clark Curve (T9, the last
+   corner onto the start straight). The three medium corners T3, T4, T8 are the
+   three left-handers of 27-46 m minimum radius and 1.6-2.3 rad, which is why the
+   paper groups them; T5-T7 are the right-handers of the fast back section.
+   (The paper's text is not in this repository: the assignment of the regions between
+   T5 and T9 is ours, made from the circuit's layout; the curvature regions are not.)
+3. ``apex`` is where the 30 m-smoothed ``|k|`` peaks inside the range (the sharper
+   region of a merged corner).
+
+A turn's **analysis window** starts up to :data:`APPROACH` m before the curvature
+region (never before the previous turn's end), so that the braking zone is inside,
+and ends :data:`EXIT_RUN` m after it (never after the next turn's start).
+
+**Corner phases** (SPEC §6), per sample of a window, with the **driven apex** = the
+point of minimum speed inside the curvature region (where a driver's apex is; the
+geometric apex of the table is a property of the road, not of the lap):
+
+* braking: before the driven apex, ``a_x < -A_LONG`` and ``|a_x| >= |a_y|``;
+* turn-in: before the driven apex, ``a_x < -A_LONG`` and ``|a_y| > |a_x|`` (braking
+  while turning: the combined, trail-braking part of the entry);
+* mid-corner: inside the curvature region, ``|a_x| <= A_LONG`` and ``|a_y| >= A_LAT``
+  (lateral dominant, longitudinal small);
+* exit: after the driven apex, ``a_x > A_LONG``;
+* none: anything else (coasting on the approach, a straight).
+
+``A_LONG = 0.1 g`` lies above the deceleration of rolling resistance and of the drag
+at moderate speed and below any deliberate braking or driving; ``A_LAT = 0.3 g`` keeps
+straights and kinks out of the mid-corner statistics.
+
+**Torques.** The net wheel torque is ``drive_torque - brake_torque`` [N m] (the brake
+torque is a magnitude opposing the wheel's rotation; forwards it acts as a negative
+torque). In a right-hand turn the inside wheels are FR and RR, in a left-hand turn FL
+and RL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+G = 9.81  # [m/s^2] standard gravity, for accelerations in g
+A_LONG = 0.1  # [g] |a_x| threshold of braking / driving in the phase rules
+A_LAT = 0.3  # [g] |a_y| above which a sample of a curvature region is mid-corner
+APPROACH = 150.0  # [m] analysis window before a curvature region (braking zone)
+EXIT_RUN = 60.0  # [m] analysis window after a curvature region (exit)
+PHASES = ("braking", "turn_in", "mid_corner", "exit")
+WHEELS = ("FL", "FR", "RL", "RR")
+
+
+@dataclass(frozen=True)
+class Turn:
+    """One corner of a track, by arc length from the start line."""
+
+    label: str  # e.g. "T1"; "SL" is brondehach's second-to-last corner
+    name: str  # the corner's name on the circuit
+    start: float  # [m] first sample of the curvature region
+    apex: float  # [m] peak of the smoothed |curvature|
+    end: float  # [m] last sample of the curvature region
+    direction: str  # "left" | "right"
+    group: str  # the paper's turn group
+
+
+# Frozen from brondehach's curvature by the procedure of the module docstring.
+BRONDEHACH_TURNS: tuple[Turn, ...] = (
+    Turn("T1", "Paddock Hill Bend", 146.0, 280.0, 361.0, "right", "fast right-hander"),
+    Turn("T2", "Druids", 551.0, 591.0, 677.0, "right", "hairpin"),
+    Turn("T3", "Graham Hill Bend", 760.0, 872.0, 903.0, "left", "medium"),
+    Turn("T4", "Surtees", 1152.0, 1302.0, 1325.0, "left", "medium"),
+    Turn("T5", "Hawthorn Bend", 1959.0, 2058.0, 2123.0, "right", "fast sequence"),
+    Turn("T6", "Westfield Bend", 2319.0, 2356.0, 2495.0, "right", "fast sequence"),
+    Turn("T7", "Dingle Dell/Sheene", 2600.0, 2745.0, 2866.0, "right", "fast sequence"),
+    Turn("T8", "Stirling's", 2951.0, 3018.0, 3043.0, "left", "medium"),
+    Turn("SL", "Clearways", 3408.0, 3431.0, 3556.0, "right", "last corners"),
+    Turn("T9", "Clark Curve", 3609.0, 3653.0, 3730.0, "right", "last corners"),
+)
+BRONDEHACH_LENGTH = 3919.32  # [m] the track the table was derived from
+
+# The paper's turn groups, in driving order.
+GROUPS: dict[str, tuple[str, ...]] = {
+    "fast right-hander": ("T1",),
+    "hairpin": ("T2",),
+    "medium": ("T3", "T4", "T8"),
+    "fast sequence": ("T5", "T6", "T7"),
+    "last corners": ("SL", "T9"),
+}
+
+
+# ------------------------------------------------------------------------------------
+# g-g
+
+
+def gg_points(telemetry: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral and longitudinal acceleration in g: ``(a_y / g, a_x / g)``, each [T]."""
+    ax = np.asarray(telemetry["ax"], np.float64) / G
+    ay = np.asarray(telemetry["ay"], np.float64) / G
+    return ay, ax
+
+
+def combined_g(telemetry: dict) -> np.ndarray:
+    """[T] combined acceleration ``sqrt(a_x^2 + a_y^2) / g``."""
+    ay, ax = gg_points(telemetry)
+    return np.hypot(ax, ay)
+
+
+def gg_envelope(ay_g: np.ndarray, ax_g: np.ndarray, bins: int = 36) -> dict:
+    """Maximum combined g per direction bin, and the enclosed area.
+
+    Args:
+      ay_g: [T] lateral acceleration [g] (horizontal axis of the GG-diagram).
+      ax_g: [T] longitudinal acceleration [g] (vertical axis).
+      bins: number of equal direction bins over 360 deg.
+
+    Returns:
+      ``angle`` [bins] bin centres [rad] (``atan2(a_x, a_y)``), ``radius`` [bins]
+      maximum combined g per bin (0 where a bin is empty), ``x``/``y`` [bins] the
+      envelope's points (``a_y``, ``a_x`` [g]), ``area`` [g^2] of that polygon,
+      ``count`` [bins] samples per bin.
+    """
+    ay_g = np.asarray(ay_g, np.float64).ravel()
+    ax_g = np.asarray(ax_g, np.float64).ravel()
+    edges = np.linspace(-np.pi, np.pi, bins + 1)
+    centre = 0.5 * (edges[:-1] + edges[1:])
+    theta = np.arctan2(ax_g, ay_g)
+    idx = np.clip(np.searchsorted(edges, theta, side="right") - 1, 0, bins - 1)
+    r = np.hypot(ax_g, ay_g)
+    radius = np.zeros(bins)
+    np.maximum.at(radius, idx, r)
+    count = np.bincount(idx, minlength=bins)
+    x, y = radius * np.cos(centre), radius * np.sin(centre)
+    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    return {
+        "angle": centre,
+        "radius": radius,
+        "x": x,
+        "y": y,
+        "area": area,
+        "count": count,
+    }
+
+
+# ------------------------------------------------------------------------------------
+# Corners
+
+
+def smooth_periodic(values: np.ndarray, width: int) -> np.ndarray:
+    """Moving average of ``width`` samples over a closed loop."""
+    values = np.asarray(values, np.float64)
+    w = max(int(width), 1)
+    if w == 1:
+        return values.copy()
+    padded = np.concatenate([values[-w:], values, values[:w]])
+    return np.convolve(padded, np.ones(w) / w, mode="same")[w:-w]
+
+
+def detect_corners(
+    curvature: np.ndarray,
+    length: float,
+    threshold: float = 1.0 / 250.0,
+    smooth: float = 30.0,
+    min_turn: float = 0.35,
+    merge_gap: float = 40.0,
+) -> list[Turn]:
+    """Corners of a closed track from its curvature, in driving order.
+
+    The same rule as :func:`a4wd_jax.plots.detect_turns`: smoothed ``|k|`` above
+    ``threshold``, same-direction regions less than ``merge_gap`` apart merged, at
+    least ``min_turn`` of net heading change.
+
+    Args:
+      curvature: [N] centre-line curvature [1/m] at uniform arc-length samples, + left.
+      length: [m] track length.
+      threshold: [1/m] smoothed |curvature| above which the road turns.
+      smooth: [m] moving-average width.
+      min_turn: [rad] smallest heading change of a corner.
+      merge_gap: [m] gap below which two same-direction regions are one corner.
+
+    Returns:
+      Turns labelled ``C1``, ``C2``, ... with group ``"detected"``.
+    """
+    k = np.asarray(curvature, np.float64)
+    n = k.size
+    ds = float(length) / n
+    ks = smooth_periodic(k, int(round(smooth / ds)))
+    on = np.abs(ks) > threshold
+    if on.all() or not on.any():
+        return []
+    shift = int(np.argmin(on))  # index 0 on a straight: no region wraps
+    on_r, sg_r, ks_r = (np.roll(a, -shift) for a in (on, np.sign(ks), ks))
+    regions: list[list] = []
+    i = 0
+    while i < n:
+        if on_r[i]:
+            j = i
+            while j + 1 < n and on_r[j + 1] and sg_r[j + 1] == sg_r[i]:
+                j += 1
+            if (
+                regions
+                and regions[-1][2] == sg_r[i]
+                and i - regions[-1][1] <= round(merge_gap / ds)
+            ):
+                regions[-1][1] = j
+            else:
+                regions.append([i, j, sg_r[i]])
+            i = j + 1
+        else:
+            i += 1
+    out = []
+    for i, j, sign in regions:
+        if abs(ks_r[i : j + 1].sum() * ds) < min_turn:
+            continue
+        apex = i + int(np.argmax(np.abs(ks_r[i : j + 1])))
+        s0, sa, s1 = (((q + shift) % n) * ds for q in (i, apex, j))
+        out.append((s0, sa, s1, "left" if sign > 0 else "right"))
+    out.sort()
+    return [
+        Turn(f"C{m}", f"corner {m}", s0, sa, s1, d, "detected")
+        for m, (s0, sa, s1, d) in enumerate(out, start=1)
+    ]
+
+
+def turns_for(track_name: str, curvature=None, length: float | None = None):
+    """The paper's table for brondehach, else the corners detected from curvature."""
+    if track_name == "brondehach":
+        return BRONDEHACH_TURNS
+    if curvature is None or length is None:
+        raise ValueError(f"track {track_name!r}: pass its curvature and length")
+    return tuple(detect_corners(curvature, length))
+
+
+def turn_windows(turns, length: float) -> list[tuple[float, float]]:
+    """[m] ``(from, to)`` analysis window of each turn (approach and exit added)."""
+    out = []
+    n = len(turns)
+    for i, t in enumerate(turns):
+        prev_end = turns[i - 1].end if i > 0 else turns[-1].end - length
+        next_start = turns[i + 1].start if i + 1 < n else turns[0].start + length
+        lo = max(t.start - APPROACH, prev_end) if n > 1 else t.start - APPROACH
+        hi = min(t.end + EXIT_RUN, next_start) if n > 1 else t.end + EXIT_RUN
+        out.append((lo, hi))
+    return out
+
+
+def _in_range(s: np.ndarray, lo: float, hi: float, length: float) -> np.ndarray:
+    """Samples with arc length in [lo, hi] on a loop of ``length`` (lo may be < 0)."""
+    rel = np.mod(s - lo, length)
+    return rel <= (hi - lo)
+
+
+def _position(telemetry: dict, length: float) -> np.ndarray:
+    return np.mod(np.asarray(telemetry["s"], np.float64), length)
+
+
+def label_phases(telemetry: dict, turns, length: float) -> dict:
+    """Turn and phase of every sample.
+
+    Args:
+      telemetry: dict with ``s``, ``ax``, ``ay``, ``speed`` ([T]).
+      turns: the track's turns (e.g. :data:`BRONDEHACH_TURNS`).
+      length: [m] track length.
+
+    Returns:
+      ``turn`` [T] int index into ``turns`` (-1 outside every window), ``phase`` [T]
+      int index into :data:`PHASES` (-1: none), ``apex`` [len(turns)] int sample index
+      of each turn's driven apex (-1 if the lap never reached the turn).
+    """
+    s = _position(telemetry, length)
+    ay, ax = gg_points(telemetry)
+    speed = np.asarray(telemetry["speed"], np.float64)
+    t_n = s.size
+    turn_of = np.full(t_n, -1)
+    phase = np.full(t_n, -1)
+    apexes = np.full(len(turns), -1)
+    for i, (t, (lo, hi)) in enumerate(
+        zip(turns, turn_windows(turns, length), strict=True)
+    ):
+        win = np.flatnonzero(_in_range(s, lo, hi, length))
+        core = np.flatnonzero(_in_range(s, t.start, t.end, length))
+        if core.size == 0:
+            continue
+        apex = int(core[np.argmin(speed[core])])
+        apexes[i] = apex
+        turn_of[win] = i
+        before = win[win < apex]
+        after = win[win > apex]
+        braking = ax < -A_LONG
+        phase[before[braking[before] & (np.abs(ax[before]) >= np.abs(ay[before]))]] = 0
+        phase[before[braking[before] & (np.abs(ay[before]) > np.abs(ax[before]))]] = 1
+        mid = core[(np.abs(ax[core]) <= A_LONG) & (np.abs(ay[core]) >= A_LAT)]
+        phase[mid] = 2
+        phase[after[ax[after] > A_LONG]] = 3
+    return {"turn": turn_of, "phase": phase, "apex": apexes}
+
+
+def _stats(values: np.ndarray) -> dict:
+    if values.size == 0:
+        return {"mean": float("nan"), "p90": float("nan"), "n": 0}
+    return {
+        "mean": float(np.mean(values)),
+        "p90": float(np.percentile(values, 90)),
+        "n": int(values.size),
+    }
+
+
+def phase_stats(telemetry: dict, labels: dict) -> dict:
+    """Combined g [g] per phase over all turns: ``{phase: {mean, p90, n}}``."""
+    c = combined_g(telemetry)
+    return {p: _stats(c[labels["phase"] == k]) for k, p in enumerate(PHASES)}
+
+
+def net_torque(telemetry: dict) -> np.ndarray:
+    """[T, 4] wheel torque ``drive - brake`` [N m] (FL, FR, RL, RR)."""
+    return np.asarray(telemetry["drive_torque"], np.float64) - np.asarray(
+        telemetry["brake_torque"], np.float64
+    )
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(np.mean(x)) if x.size else float("nan")
+
+
+def turn_stats(telemetry: dict, turns, labels: dict) -> list[dict]:
+    """Per-turn numbers: speeds, time, steering, combined g per phase, torques.
+
+    Torques [N m], means over the window's samples: ``inside``/``outside`` (the
+    turn's inside and outside wheels, front and rear together) and ``front``/``rear``
+    of the net torque when driving (net > 0) and of the brake torque when braking
+    (phase braking or turn-in); steering [deg] of the road wheels.
+    """
+    speed = np.asarray(telemetry["speed"], np.float64)
+    steer = np.degrees(np.asarray(telemetry["steer"], np.float64))
+    time = np.asarray(telemetry["time"], np.float64)
+    c = combined_g(telemetry)
+    net = net_torque(telemetry)
+    brake = np.asarray(telemetry["brake_torque"], np.float64)
+    out = []
+    for i, t in enumerate(turns):
+        row = {**asdict(t), "reached": bool(labels["apex"][i] >= 0)}
+        win = np.flatnonzero(labels["turn"] == i)
+        if win.size == 0 or labels["apex"][i] < 0:
+            out.append(row)
+            continue
+        ph = labels["phase"][win]
+        inside = [1, 3] if t.direction == "right" else [0, 2]
+        outside = [0, 2] if t.direction == "right" else [1, 3]
+        drive = net[win].clip(min=0.0)
+        brk = brake[win][(ph == 0) | (ph == 1)]
+        mid = win[ph == 2]
+        row.update(
+            entry_speed=float(speed[win[0]]),
+            min_speed=float(speed[labels["apex"][i]]),
+            exit_speed=float(speed[win[-1]]),
+            time=float(time[win[-1]] - time[win[0]]),
+            max_abs_steer=float(np.abs(steer[win]).max()),
+            mid_abs_steer=_mean(np.abs(steer[mid])),
+            peak_combined_g=float(c[win].max()),
+            phases={p: _stats(c[win][ph == k]) for k, p in enumerate(PHASES)},
+            drive_torque={
+                "inside": _mean(drive[:, inside]),
+                "outside": _mean(drive[:, outside]),
+                "front": _mean(drive[:, :2]),
+                "rear": _mean(drive[:, 2:]),
+            },
+            brake_torque={
+                "inside": _mean(brk[:, inside]),
+                "outside": _mean(brk[:, outside]),
+                "front": _mean(brk[:, :2]),
+                "rear": _mean(brk[:, 2:]),
+            },
+        )
+        out.append(row)
+    return out
+
+
+def group_stats(telemetry: dict, turns, labels: dict, groups=None) -> dict:
+    """Combined g per phase and torque splits pooled over each of the paper's groups."""
+    groups = GROUPS if groups is None else groups
+    label_index = {t.label: i for i, t in enumerate(turns)}
+    c = combined_g(telemetry)
+    net = net_torque(telemetry)
+    brake = np.asarray(telemetry["brake_torque"], np.float64)
+    out = {}
+    for name, labels_ in groups.items():
+        idx = [label_index[x] for x in labels_ if x in label_index]
+        if not idx:
+            continue
+        sel = np.isin(labels["turn"], idx)
+        ph = labels["phase"]
+        brk = brake[sel & ((ph == 0) | (ph == 1))]
+        out[name] = {
+            "turns": list(labels_),
+            "phases": {p: _stats(c[sel & (ph == k)]) for k, p in enumerate(PHASES)},
+            "brake_front": _mean(brk[:, :2]),
+            "brake_rear": _mean(brk[:, 2:]),
+            "drive_front": _mean(net[sel].clip(min=0.0)[:, :2]),
+            "drive_rear": _mean(net[sel].clip(min=0.0)[:, 2:]),
+        }
+    return out
+
+
+def lap_summary(telemetry: dict) -> dict:
+    """Lap time [s] (NaN if not finished), distance [m], top speed, peak combined g."""
+    lap = np.asarray(telemetry["lap_time"], np.float64)
+    finished = bool(lap.size and np.isfinite(lap[-1]))
+    return {
+        "finished": finished,
+        "lap_time": float(lap[-1]) if finished else float("nan"),
+        "distance": float(np.asarray(telemetry["episode_distance"])[-1]),
+        "time": float(np.asarray(telemetry["time"])[-1]),
+        "top_speed": float(np.max(telemetry["speed"])),
+        "peak_combined_g": float(np.max(combined_g(telemetry))),
+        "steps": int(lap.size),
+    }
+
+
+def analyse(telemetry: dict, turns, length: float, bins: int = 36) -> dict:
+    """Everything of one lap: summary, envelope, phases, turns, groups (JSON-ready)."""
+    labels = label_phases(telemetry, turns, length)
+    ay, ax = gg_points(telemetry)
+    env = gg_envelope(ay, ax, bins)
+    return {
+        "lap": lap_summary(telemetry),
+        "gg_envelope": {
+            "area": env["area"],
+            "max_braking": float(max(-ax.min(), 0.0)),
+            "max_drive": float(max(ax.max(), 0.0)),
+            "max_lateral": float(np.abs(ay).max()),
+            "angle_deg": np.degrees(env["angle"]).round(2).tolist(),
+            "radius": env["radius"].round(4).tolist(),
+        },
+        "phases": phase_stats(telemetry, labels),
+        "turns": turn_stats(telemetry, turns, labels),
+        "groups": group_stats(telemetry, turns, labels),
+    }
+
+
+def phase_gain(a: dict, b: dict) -> dict:
+    """Percent gain of run ``a`` over run ``b`` in combined g per phase (mean, p90)."""
+    out = {}
+    for p in PHASES:
+        pa, pb = a["phases"][p], b["phases"][p]
+        out[p] = {
+            k: 100.0 * (pa[k] / pb[k] - 1.0) if pb[k] and np.isfinite(pb[k]) else None
+            for k in ("mean", "p90")
+        }
+    return out
+
+
+def json_safe(obj):
+    """``obj`` with NaN/inf floats as None and numpy scalars/arrays as Python values."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
