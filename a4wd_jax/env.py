@@ -695,6 +695,12 @@ class RacingEnv(Env):
         return self.config.dt
 
     @property
+    def reset_is_deterministic(self) -> bool:
+        """True when ``reset`` ignores its key (standing starts): every fresh reset
+        is then the same state, which the auto-reset wrapper computes only once."""
+        return self.config.start == "standing"
+
+    @property
     def episode_length(self) -> int:
         """Agent steps in the time limit (3000 for 150 s): brax's ``episode_length``."""
         limit = self.config.limit_steps

@@ -107,6 +107,11 @@ class AutoResetWrapper(Wrapper):
     (``lax.cond`` over the batch), and replace ``pipeline_state`` and ``obs`` where
     ``done``. ``info["final_obs"]`` is the observation the env reached on this step,
     before any reset (equal to ``obs`` where not done).
+
+    When the env's reset ignores its key (``reset_is_deterministic``: standing
+    starts), a fresh reset is the same state every time; it is computed once, kept in
+    ``info["first_state"]``, and reused, which is exactly what resetting afresh would
+    give at none of the cost (a reset includes a lidar scan).
     """
 
     def reset(self, rng: jax.Array) -> State:
@@ -119,7 +124,12 @@ class AutoResetWrapper(Wrapper):
         info = dict(state.info)
         info["rng"] = rng
         info["final_obs"] = state.obs
+        if self._deterministic():
+            info["first_state"] = (state.pipeline_state, state.obs)
         return state.replace(info=info)
+
+    def _deterministic(self) -> bool:
+        return bool(getattr(self.env, "reset_is_deterministic", False))
 
     def step(self, state: State, action: jax.Array) -> State:
         nstate = self.env.step(state, action)
@@ -131,11 +141,13 @@ class AutoResetWrapper(Wrapper):
             return jnp.where(mask, new, old)
 
         def fresh(_):
-            first = self.env.reset(reset_keys)
+            if self._deterministic():
+                first = state.info["first_state"]
+            else:
+                new = self.env.reset(reset_keys)
+                first = (new.pipeline_state, new.obs)
             return jax.tree_util.tree_map(
-                where_done,
-                (first.pipeline_state, first.obs),
-                (nstate.pipeline_state, nstate.obs),
+                where_done, first, (nstate.pipeline_state, nstate.obs)
             )
 
         def keep(_):

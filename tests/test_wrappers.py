@@ -94,3 +94,27 @@ def test_reset_is_deterministic(batched):
     a = step(reset(jax.random.PRNGKey(5)), DRIVE)
     b = step(reset(jax.random.PRNGKey(5)), DRIVE)
     np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
+
+
+def test_standing_start_reset_equals_a_fresh_reset():
+    # A standing start ignores the key, so the wrapper reuses its one reset state;
+    # it must equal what a fresh reset of the env gives, field by field.
+    single = E.make_env(time_limit=0.1)  # truncates every 2 agent steps
+    assert single.reset_is_deterministic
+    env = W.wrap(single, N)
+    st = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for _ in range(2):
+        st = step(st, DRIVE)
+    assert np.all(np.asarray(st.done) == 1.0)
+    # A fresh batched reset with other keys, as the wrapper would otherwise compute.
+    keys = jax.random.split(jax.random.PRNGKey(123), N)
+    fresh = jax.jit(jax.vmap(single.reset))(keys)
+    for a, b in zip(
+        jax.tree_util.tree_leaves((st.pipeline_state, st.obs)),
+        jax.tree_util.tree_leaves((fresh.pipeline_state, fresh.obs)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The finished episode's last observation is kept apart.
+    assert not np.allclose(np.asarray(st.info["final_obs"]), np.asarray(st.obs))
