@@ -1,0 +1,559 @@
+"""The study's figures: ``python -m a4wd_jax.analyze RUN_DIR [--compare ...]``.
+
+Each source is a run directory or a telemetry ``.npz``. For a run directory the lap
+is ``RUN_DIR/evaluation/lap_0.npz`` (written by :mod:`a4wd_jax.evaluate`) if it
+exists, else the latest deterministic lap of training (``evals/step_*.npz``); the
+track and car come from ``config.json`` and the learning curve from ``metrics.csv``.
+For a ``.npz`` the track is ``--track`` (default brondehach) and the car is passive
+when the telemetry has a ``gear`` channel.
+
+Writes to ``--out`` (default ``RUN_DIR/analysis`` or ``<npz folder>/analysis``):
+
+* ``lap_<label>.png``: the full lap against distance: steering, the four net wheel
+  torques, speed with the four wheel speeds, track position; turns shaded;
+* ``gg.png``: the GG-diagram of every source overlaid, with its envelope;
+* ``phases.png``: combined g per corner phase (mean and 90th percentile) per source;
+* ``turns/<turn>.png``: each turn zoomed: speed, steering, wheel torques, combined g;
+* ``map_speed_<label>.png``, ``map_torque_<label>.png``: the track coloured by speed
+  and by the left-right torque difference ``(FL + RL) - (FR + RR)``;
+* ``learning_curve.png``: explored and exploited lap times against env steps (run
+  directories only);
+* ``analysis.json``: the numbers behind every figure (:func:`a4wd_jax.analysis.analyse`
+  per source, the per-phase combined-g gain of the first source over each other one,
+  the learning-curve milestones, the turn table, the figure files).
+
+Colours: FL blue, FR orange, RL green, RR red in every figure; sources in black,
+purple, brown, olive, with solid, dashed, dotted lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from a4wd_jax import analysis as an  # noqa: E402
+from a4wd_jax import plots  # noqa: E402
+from a4wd_jax import track as trk  # noqa: E402
+
+WHEEL_COLORS = {
+    "FL": "tab:blue",
+    "FR": "tab:orange",
+    "RL": "tab:green",
+    "RR": "tab:red",
+}
+RUN_COLORS = ("black", "tab:purple", "tab:brown", "tab:olive")
+RUN_STYLES = ("-", "--", ":", "-.")
+PHASE_COLORS = {
+    "braking": "tab:red",
+    "turn_in": "tab:orange",
+    "mid_corner": "tab:cyan",
+    "exit": "tab:green",
+}
+DPI = 110
+
+
+@dataclass
+class Source:
+    """One lap to analyse and where it came from."""
+
+    label: str
+    path: Path
+    telemetry: dict
+    track: trk.Track
+    car: str
+    run_dir: Path | None = None
+    metrics: list[dict] = field(default_factory=list)
+
+
+def _latest_lap(run_dir: Path) -> Path:
+    own = run_dir / "evaluation" / "lap_0.npz"
+    if own.exists():
+        return own
+    laps = sorted((run_dir / "evals").glob("step_*.npz"))
+    if not laps:
+        raise FileNotFoundError(
+            f"{run_dir}: no evaluation/lap_0.npz and no evals/step_*.npz; run "
+            f"python -m a4wd_jax.evaluate {run_dir} first"
+        )
+    return laps[-1]
+
+
+def _read_metrics(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_source(spec: str, track: str = "brondehach", label: str | None = None):
+    """A :class:`Source` from a run directory or a telemetry ``.npz``."""
+    path = Path(spec)
+    if path.is_dir():
+        cfg = json.loads((path / "config.json").read_text())
+        lap = _latest_lap(path)
+        tel = {k: np.asarray(v) for k, v in np.load(lap).items()}
+        return Source(
+            label=label or f"{cfg['car']} ({path.name})",
+            path=lap,
+            telemetry=tel,
+            track=trk.load(cfg["track"]),
+            car=cfg["car"],
+            run_dir=path,
+            metrics=_read_metrics(path / "metrics.csv"),
+        )
+    if not path.exists():
+        raise FileNotFoundError(f"{spec}: neither a run directory nor a .npz file")
+    tel = {k: np.asarray(v) for k, v in np.load(path).items()}
+    return Source(
+        label=label or path.stem,
+        path=path,
+        telemetry=tel,
+        track=trk.load(track),
+        car="passive" if "gear" in tel else "active",
+    )
+
+
+def _slug(label: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in label).strip("_")
+
+
+def _turns(src: Source):
+    a = trk.to_numpy(src.track)
+    return an.turns_for(src.track.name, a["curvature"], float(a["length"]))
+
+
+def _shade_turns(ax, turns, top: bool = False):
+    for t in turns:
+        ax.axvspan(t.start, t.end, color="0.9", zorder=0)
+        if top:
+            ax.text(
+                0.5 * (t.start + t.end),
+                1.02,
+                t.label,
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                va="bottom",
+                fontsize=8,
+                color="navy",
+                weight="bold",
+            )
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------------------------
+# Figures
+
+
+def fig_lap(src: Source, turns, path: Path) -> Path:
+    """Steering, wheel torques, speeds and track position against distance."""
+    t = src.telemetry
+    s = np.asarray(t["episode_distance"], np.float64)
+    net = an.net_torque(t)
+    fig, axes = plt.subplots(4, 1, figsize=(14, 11), sharex=True)
+    axes[0].plot(s, np.degrees(t["steer"]), color="black", lw=1)
+    axes[0].set_ylabel("road-wheel steer [deg]\n(+ left)")
+    for w, name in enumerate(an.WHEELS):
+        axes[1].plot(s, net[:, w], color=WHEEL_COLORS[name], lw=0.9, label=name)
+        axes[2].plot(
+            s,
+            t["wheel_speed"][:, w] * 3.6,
+            color=WHEEL_COLORS[name],
+            lw=0.7,
+            label=name,
+        )
+    axes[1].set_ylabel("wheel torque\ndrive - brake [N m]")
+    axes[1].legend(ncol=4, loc="upper right", fontsize=8)
+    axes[2].plot(s, t["speed"] * 3.6, color="black", lw=1.4, label="CG speed")
+    axes[2].set_ylabel("speed [km/h]")
+    axes[2].legend(ncol=5, loc="upper right", fontsize=8)
+    axes[3].plot(s, t["track_pos"], color="black", lw=1)
+    axes[3].axhline(1.0, color="0.4", ls="--", lw=0.7)
+    axes[3].axhline(-1.0, color="0.4", ls="--", lw=0.7)
+    axes[3].set_ylabel("track position [-]\n(+1 left edge)")
+    axes[3].set_xlabel("episode distance [m]")
+    for i, ax in enumerate(axes):
+        _shade_turns(ax, turns, top=i == 0)
+        ax.grid(True, lw=0.3, alpha=0.6)
+    lap = an.lap_summary(t)
+    when = f"{lap['lap_time']:.2f} s" if lap["finished"] else "not finished"
+    fig.suptitle(f"{src.label} ({src.car} 4WD): {when}, {lap['distance']:.0f} m")
+    return _save(fig, path)
+
+
+def fig_gg(sources, results, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(8, 8))
+    for i, (src, res) in enumerate(zip(sources, results, strict=True)):
+        ay, axg = an.gg_points(src.telemetry)
+        color = RUN_COLORS[i % len(RUN_COLORS)]
+        ax.scatter(ay, axg, s=3, alpha=0.25, color=color)
+        env = res["_envelope"]
+        ax.plot(
+            np.append(env["x"], env["x"][0]),
+            np.append(env["y"], env["y"][0]),
+            color=color,
+            ls=RUN_STYLES[i % len(RUN_STYLES)],
+            lw=2,
+            label=f"{src.label}: envelope {env['area']:.2f} g$^2$",
+        )
+    ax.axhline(0, color="0.5", lw=0.5)
+    ax.axvline(0, color="0.5", lw=0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("lateral acceleration a_y [g] (+ left)")
+    ax.set_ylabel("longitudinal acceleration a_x [g] (+ drive)")
+    ax.set_title("GG-diagram (points: agent steps; lines: max combined g per 10 deg)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(True, lw=0.3, alpha=0.6)
+    return _save(fig, path)
+
+
+def fig_phases(sources, results, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(9, 5))
+    n = len(sources)
+    width = 0.8 / n
+    x = np.arange(len(an.PHASES))
+    for i, (src, res) in enumerate(zip(sources, results, strict=True)):
+        mean = [res["phases"][p]["mean"] for p in an.PHASES]
+        p90 = [res["phases"][p]["p90"] for p in an.PHASES]
+        color = RUN_COLORS[i % len(RUN_COLORS)]
+        pos = x - 0.4 + width * (i + 0.5)
+        ax.bar(pos, mean, width, color=color, alpha=0.7, label=f"{src.label}: mean")
+        ax.scatter(pos, p90, marker="_", s=300, color=color, label=f"{src.label}: p90")
+    ax.set_xticks(x, [p.replace("_", "-") for p in an.PHASES])
+    ax.set_ylabel("combined acceleration [g]")
+    ax.set_title("combined g per corner phase, all turns")
+    ax.legend(fontsize=8)
+    ax.grid(True, axis="y", lw=0.3, alpha=0.6)
+    return _save(fig, path)
+
+
+def fig_turn(sources, results, turn_index: int, path: Path) -> Path:
+    """One turn's window: speed, steering, wheel torques, combined g."""
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    turn = results[0]["_turns"][turn_index]
+    for i, (src, res) in enumerate(zip(sources, results, strict=True)):
+        labels = res["_labels"]
+        sel = labels["turn"] == turn_index
+        if not sel.any():
+            continue
+        t = src.telemetry
+        s = np.asarray(t["s"], np.float64)[sel]
+        style = RUN_STYLES[i % len(RUN_STYLES)]
+        color = RUN_COLORS[i % len(RUN_COLORS)]
+        axes[0].plot(s, t["speed"][sel] * 3.6, color=color, ls=style, label=src.label)
+        axes[1].plot(s, np.degrees(t["steer"][sel]), color=color, ls=style)
+        net = an.net_torque(t)[sel]
+        for w, name in enumerate(an.WHEELS):
+            axes[2].plot(
+                s,
+                net[:, w],
+                color=WHEEL_COLORS[name],
+                ls=style,
+                lw=1,
+                label=f"{name} ({src.label})" if i < 2 else None,
+            )
+        axes[3].plot(s, an.combined_g(t)[sel], color=color, ls=style)
+        if i == 0:
+            ph = labels["phase"][sel]
+            for k, p in enumerate(an.PHASES):
+                m = ph == k
+                axes[3].scatter(
+                    s[m],
+                    an.combined_g(t)[sel][m],
+                    s=10,
+                    color=PHASE_COLORS[p],
+                    label=p.replace("_", "-"),
+                    zorder=3,
+                )
+    for ax in axes:
+        ax.axvspan(turn["start"], turn["end"], color="0.92", zorder=0)
+        ax.axvline(turn["apex"], color="0.5", ls=":", lw=0.8)
+        ax.grid(True, lw=0.3, alpha=0.6)
+    axes[0].set_ylabel("speed [km/h]")
+    axes[0].legend(fontsize=8)
+    axes[1].set_ylabel("road-wheel steer [deg]")
+    axes[2].set_ylabel("wheel torque\ndrive - brake [N m]")
+    axes[2].legend(ncol=4, fontsize=7)
+    axes[3].set_ylabel("combined g [g]")
+    axes[3].legend(ncol=4, fontsize=8, title=f"phases of {sources[0].label}")
+    axes[3].set_xlabel("arc length from the start line [m]")
+    fig.suptitle(
+        f"{turn['label']} {turn['name']} ({turn['direction']}, {turn['group']}); "
+        "grey: curvature region, dotted: geometric apex"
+    )
+    return _save(fig, path)
+
+
+def _label_turns_on_map(ax, track, turns):
+    a = trk.to_numpy(track)
+    ds = float(a["length"]) / track.n
+    nx, ny = -np.sin(a["heading"]), np.cos(a["heading"])
+    for t in turns:
+        i = int(round(t.apex / ds)) % track.n
+        side = -1.0 if t.direction == "left" else 1.0  # outside of the turn
+        off = (a["barrier_left"][i] if side > 0 else a["barrier_right"][i]) + 16.0
+        ax.text(
+            a["x"][i] + side * nx[i] * off,
+            a["y"][i] + side * ny[i] * off,
+            t.label,
+            fontsize=10,
+            ha="center",
+            va="center",
+            color="navy",
+            weight="bold",
+        )
+
+
+def fig_maps(src: Source, turns, out: Path) -> list[Path]:
+    t = src.telemetry
+    net = an.net_torque(t)
+    diff = (net[:, 0] + net[:, 2]) - (net[:, 1] + net[:, 3])
+    paths = []
+    for name, values, label, cmap in (
+        ("speed", t["speed"] * 3.6, "speed [km/h]", "viridis"),
+        (
+            "torque",
+            diff,
+            "left - right wheel torque (FL+RL) - (FR+RR) [N m]",
+            "coolwarm",
+        ),
+    ):
+        fig = plots.track_map(
+            src.track,
+            None,
+            values=np.asarray(values, np.float64),
+            line_xy=(t["x"], t["y"]),
+            label=label,
+            title=f"{src.label}: {label.split(' [')[0]}",
+            cmap=cmap,
+            turns=False,
+        )
+        ax = fig.axes[0]
+        if name == "torque":
+            lim = float(np.max(np.abs(diff))) or 1.0
+            ax.collections[-1].set_clim(-lim, lim)
+        _label_turns_on_map(ax, src.track, turns)
+        paths.append(_save(fig, out / f"map_{name}_{_slug(src.label)}.png"))
+    return paths
+
+
+def _column(rows, key) -> np.ndarray:
+    out = []
+    for r in rows:
+        try:
+            out.append(float(r.get(key, "nan")))
+        except (TypeError, ValueError):
+            out.append(float("nan"))
+    return np.asarray(out)
+
+
+def learning_curve(rows: list[dict]) -> dict:
+    """Milestones of a run's metrics.csv (env steps of the first finished laps)."""
+    steps = _column(rows, "env_steps")
+    out = {"env_steps": float(steps[-1]) if steps.size else 0.0}
+    for key in ("lap_time_explored_best", "lap_time_exploited"):
+        v = _column(rows, key)
+        ok = np.isfinite(v)
+        out[f"first_{key}_step"] = float(steps[ok][0]) if ok.any() else None
+        out[f"min_{key}"] = float(v[ok].min()) if ok.any() else None
+    d = _column(rows, "eval_distance")
+    out["max_eval_distance"] = float(np.nanmax(d)) if np.isfinite(d).any() else None
+    return out
+
+
+def fig_learning(sources, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(10, 5.5))
+    ax2 = ax.twinx()
+    for i, src in enumerate(sources):
+        rows = src.metrics
+        steps = _column(rows, "env_steps")
+        color = RUN_COLORS[i % len(RUN_COLORS)]
+        ax.plot(
+            steps,
+            _column(rows, "lap_time_explored"),
+            color=color,
+            alpha=0.4,
+            lw=0.8,
+            label=f"{src.label}: explored (mean)",
+        )
+        ax.plot(
+            steps,
+            _column(rows, "lap_time_explored_best"),
+            color=color,
+            lw=1.2,
+            label=f"{src.label}: explored (best)",
+        )
+        ax.plot(
+            steps,
+            _column(rows, "lap_time_exploited"),
+            color=color,
+            lw=2,
+            ls="--",
+            marker="o",
+            ms=3,
+            label=f"{src.label}: exploited (deterministic)",
+        )
+        ax2.plot(
+            steps,
+            _column(rows, "eval_distance"),
+            color=color,
+            lw=1,
+            ls=":",
+            label=f"{src.label}: deterministic lap distance",
+        )
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("lap time [s]")
+    ax2.set_ylabel("deterministic lap distance [m] (dotted)")
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="best")
+    ax.set_title("learning curve: explored (sampled actions) vs exploited laps")
+    ax.grid(True, lw=0.3, alpha=0.6)
+    return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------
+# Driver
+
+
+def analyze(
+    specs: list[str],
+    out: str | Path | None = None,
+    track: str = "brondehach",
+    labels: list[str] | None = None,
+) -> dict:
+    """Write every figure and ``analysis.json`` for the sources; return the JSON."""
+    labels = list(labels or [])
+    sources = [
+        load_source(spec, track, labels[i] if i < len(labels) else None)
+        for i, spec in enumerate(specs)
+    ]
+    first = Path(specs[0])
+    out = Path(out) if out else (first if first.is_dir() else first.parent) / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    turns = _turns(sources[0])
+    results = []
+    for src in sources:
+        length = float(src.track.length)
+        res = an.analyse(src.telemetry, turns, length)
+        labels_ = an.label_phases(src.telemetry, turns, length)
+        ay, axg = an.gg_points(src.telemetry)
+        res["_labels"] = labels_
+        res["_envelope"] = an.gg_envelope(ay, axg)
+        res["_turns"] = [asdict(t) for t in turns]
+        results.append(res)
+    figures: dict[str, str | list[str]] = {}
+    for src in sources:
+        slug = _slug(src.label)
+        figures[f"lap_{slug}"] = str(fig_lap(src, turns, out / f"lap_{slug}.png"))
+        for p in fig_maps(src, turns, out):
+            figures[p.stem] = str(p)
+    figures["gg"] = str(fig_gg(sources, results, out / "gg.png"))
+    figures["phases"] = str(fig_phases(sources, results, out / "phases.png"))
+    figures["turns"] = [
+        str(fig_turn(sources, results, i, out / "turns" / f"{t.label}.png"))
+        for i, t in enumerate(turns)
+        if any((r["_labels"]["apex"][i] >= 0) for r in results)
+    ]
+    runs_with_metrics = [s for s in sources if s.metrics]
+    if runs_with_metrics:
+        figures["learning_curve"] = str(
+            fig_learning(runs_with_metrics, out / "learning_curve.png")
+        )
+    report = {
+        "sources": [
+            {"label": s.label, "car": s.car, "path": str(s.path), "track": s.track.name}
+            for s in sources
+        ],
+        "turn_table": [asdict(t) for t in turns],
+        "phase_thresholds": {
+            "a_long_g": an.A_LONG,
+            "a_lat_g": an.A_LAT,
+            "approach_m": an.APPROACH,
+            "exit_run_m": an.EXIT_RUN,
+        },
+        "runs": {
+            s.label: {k: v for k, v in r.items() if not k.startswith("_")}
+            for s, r in zip(sources, results, strict=True)
+        },
+        "phase_gain_percent": {
+            f"{sources[0].label} vs {s.label}": an.phase_gain(results[0], r)
+            for s, r in zip(sources[1:], results[1:], strict=True)
+        },
+        "learning_curve": {
+            s.label: learning_curve(s.metrics) for s in runs_with_metrics
+        },
+        "figures": figures,
+    }
+    report = an.json_safe(report)
+    (out / "analysis.json").write_text(json.dumps(report, indent=2, allow_nan=False))
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m a4wd_jax.analyze",
+        description="GG-diagrams, lap and turn plots, track maps and the learning "
+        "curve of a run directory or a telemetry .npz (and others to compare).",
+    )
+    p.add_argument("source", help="run directory or telemetry .npz")
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        default=[],
+        metavar="SRC",
+        help="more sources to overlay",
+    )
+    p.add_argument("--out", help="output folder (default <source>/analysis)")
+    p.add_argument("--track", default="brondehach", help="track of .npz sources")
+    p.add_argument(
+        "--labels", nargs="+", metavar="LABEL", help="legend labels, source first"
+    )
+    args = p.parse_args(argv)
+    try:
+        report = analyze(
+            [args.source, *args.compare], args.out, args.track, args.labels
+        )
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for label, run in report["runs"].items():
+        lap = run["lap"]
+        when = f"{lap['lap_time']:.2f} s" if lap["finished"] else "not finished"
+        ph = ", ".join(
+            f"{k} {v['mean']:.2f}" if v["mean"] is not None else f"{k} -"
+            for k, v in run["phases"].items()
+        )
+        print(
+            f"{label}: {when}, envelope {run['gg_envelope']['area']:.2f} g^2; "
+            f"combined g: {ph}"
+        )
+    for pair, gain in report["phase_gain_percent"].items():
+        txt = ", ".join(
+            f"{k} {v['mean']:+.1f} %" if v["mean"] is not None else f"{k} -"
+            for k, v in gain.items()
+        )
+        print(f"gain {pair}: {txt}")
+    n = sum(len(v) if isinstance(v, list) else 1 for v in report["figures"].values())
+    print(f"{n} figures and analysis.json in {Path(report['figures']['gg']).parent}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
