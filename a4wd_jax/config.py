@@ -11,8 +11,10 @@
   scaled by 0.1 for the learner: with the paper's returns in metres (V ~ 500) and SB3's
   value clipping, V moves at most 0.2 per rollout and the critic needs thousands of
   rollouts to reach the returns' scale (SPEC §1); unclipped, a critic on returns of
-  order 50 converges within tens of iterations. Logged rewards and returns stay in the
-  env's units.
+  order 50 converges within tens of iterations. The entropy coefficient is scaled with
+  the rewards (0.01 x 0.1 = 0.001) so that the entropy bonus keeps the paper's weight
+  against the progress reward (at 0.01 the policy's spread kept growing). Logged
+  rewards and returns stay in the env's units.
 * ``tiny``: a few envs and a small network, for tests.
 """
 
@@ -51,7 +53,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     clip_value: float | None = None  # SB3 clip_range_vf; None = no value clipping
-    ent_coef: float = 0.01
+    ent_coef: float = 0.001  # 0.01 (paper) x reward_scale: the same balance as SB3's
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     adam_eps: float = 1e-5
