@@ -141,17 +141,18 @@ def gg_envelope(ay_g: np.ndarray, ax_g: np.ndarray, bins: int = 36) -> dict:
       bins: number of equal direction bins over 360 deg.
 
     Returns:
-      ``angle`` [bins] bin centres [rad] (``atan2(a_x, a_y)``), ``radius`` [bins]
-      maximum combined g per bin (0 where a bin is empty), ``x``/``y`` [bins] the
+      ``angle`` [bins] bin centres [rad] (``atan2(a_x, a_y)``; one bin is centred
+      on each axis direction when ``bins % 4 == 0``: left 0, drive pi/2), ``radius``
+      [bins] maximum combined g per bin (0 where a bin is empty), ``x``/``y`` [bins] the
       envelope's points (``a_y``, ``a_x`` [g]), ``area`` [g^2] of that polygon,
       ``count`` [bins] samples per bin.
     """
     ay_g = np.asarray(ay_g, np.float64).ravel()
     ax_g = np.asarray(ax_g, np.float64).ravel()
-    edges = np.linspace(-np.pi, np.pi, bins + 1)
-    centre = 0.5 * (edges[:-1] + edges[1:])
+    width = 2.0 * np.pi / bins
+    centre = -np.pi + width * np.arange(bins)
     theta = np.arctan2(ax_g, ay_g)
-    idx = np.clip(np.searchsorted(edges, theta, side="right") - 1, 0, bins - 1)
+    idx = np.mod(np.rint((theta + np.pi) / width).astype(int), bins)
     r = np.hypot(ax_g, ay_g)
     radius = np.zeros(bins)
     np.maximum.at(radius, idx, r)

@@ -1,0 +1,201 @@
+"""Analysis functions on synthetic telemetry with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from a4wd_jax import analysis as an
+from a4wd_jax import track as trk
+
+G = an.G
+
+
+def _car_frame_acc(x, y, yaw, dt):
+    """Specific force in the car frame from positions (central differences)."""
+    vxw, vyw = np.gradient(x, dt), np.gradient(y, dt)
+    axw, ayw = np.gradient(vxw, dt), np.gradient(vyw, dt)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return c * axw + s * ayw, -s * axw + c * ayw
+
+
+def test_constant_radius_circle_gives_v2_over_r():
+    # Left turn, R = 50 m at v = 20 m/s: a_y = v^2 / R = 8 m/s^2 = 0.8155 g, a_x = 0.
+    r, v, dt = 50.0, 20.0, 0.05
+    t = np.arange(400) * dt
+    phi = v * t / r
+    x, y, yaw = r * np.sin(phi), r * (1 - np.cos(phi)), phi
+    ax, ay = _car_frame_acc(x, y, yaw, dt)
+    tel = {"ax": ax[2:-2], "ay": ay[2:-2]}
+    lat, lon = an.gg_points(tel)
+    np.testing.assert_allclose(lat, v**2 / r / G, rtol=1e-3)
+    np.testing.assert_allclose(lon, 0.0, atol=1e-3)
+    np.testing.assert_allclose(an.combined_g(tel), 8.0 / G, rtol=1e-3)
+    env = an.gg_envelope(lat, lon, bins=36)
+    # Every point is in the bin around 0 deg (pure left): one radius, zero area.
+    hit = np.flatnonzero(env["count"])
+    assert hit.tolist() == [18]
+    assert env["radius"][18] == pytest.approx(8.0 / G, rel=1e-3)
+    assert env["area"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_envelope_of_a_ring_and_of_a_partial_diagram():
+    bins = 36
+    theta = np.linspace(-np.pi, np.pi, 3600, endpoint=False) + 1e-4
+    ay, ax = 1.5 * np.cos(theta), 1.5 * np.sin(theta)
+    env = an.gg_envelope(ay, ax, bins)
+    np.testing.assert_allclose(env["radius"], 1.5, rtol=1e-9)
+    # Regular 36-gon of circumradius 1.5 g: n/2 sin(2 pi / n) r^2.
+    expected = bins / 2 * np.sin(2 * np.pi / bins) * 1.5**2
+    assert env["area"] == pytest.approx(expected, rel=1e-9)
+    # Only braking (a_x < 0): the envelope is the lower half, the area about half.
+    lower = ax < 0
+    half = an.gg_envelope(ay[lower], ax[lower], bins)
+    assert np.all(half["radius"][half["angle"] > 0.1] == 0.0)
+    assert half["area"] == pytest.approx(expected / 2, rel=0.06)
+
+
+def _corner_telemetry():
+    """A straight, braking into a right turn (300-400 m), then driving out.
+
+    Samples every metre. Expected phases: braking 150-279 m (a_x = -1 g, no a_y),
+    turn-in 280-299 m (a_x = -0.6 g, a_y = -0.8 g), mid-corner 300-400 m (a_y = -1.2
+    g, a_x = 0), exit 401-460 m (a_x = +0.5 g). Minimum speed at 350 m.
+    """
+    s = np.arange(0.0, 700.0)
+    ax = np.where(s < 150, 0.3, 0.0)
+    ax = np.where((s >= 150) & (s < 280), -1.0, ax)
+    ax = np.where((s >= 280) & (s < 300), -0.6, ax)
+    ax = np.where(s > 400, 0.5, ax)
+    ay = np.where((s >= 280) & (s < 300), -0.8, 0.0)
+    ay = np.where((s >= 300) & (s <= 400), -1.2, ay)
+    speed = 30.0 + 0.1 * np.abs(s - 350.0)
+    n = s.size
+    braking = (s >= 150) & (s < 300)
+    torque = np.zeros((n, 4))
+    torque[:, [0, 2]] = 300.0  # outside wheels of a right-hander: FL, RL
+    torque[:, [1, 3]] = 100.0
+    torque[braking] = 0.0
+    brake = np.zeros((n, 4))
+    brake[:, :2] = 200.0  # front
+    brake[:, 2:] = 600.0  # rear
+    return {
+        "s": s,
+        "episode_distance": s,
+        "time": s / 30.0,
+        "ax": ax * G,
+        "ay": ay * G,
+        "speed": speed,
+        "steer": np.where((s >= 280) & (s <= 400), -0.05, 0.0),
+        "drive_torque": torque,
+        "brake_torque": brake * braking[:, None],
+        "lap_time": np.full(n, np.nan),
+    }
+
+
+TURN = an.Turn("T1", "test", 300.0, 350.0, 400.0, "right", "g")
+
+
+def test_straight_with_braking_gives_the_phases():
+    tel = _corner_telemetry()
+    lab = an.label_phases(tel, (TURN,), 1000.0)
+    s = tel["s"]
+    phase = lab["phase"]
+    assert lab["apex"][0] == 350
+    np.testing.assert_array_equal(np.flatnonzero(phase == 0), np.arange(150, 280))
+    np.testing.assert_array_equal(np.flatnonzero(phase == 1), np.arange(280, 300))
+    np.testing.assert_array_equal(np.flatnonzero(phase == 2), np.arange(300, 401))
+    np.testing.assert_array_equal(np.flatnonzero(phase == 3), np.arange(401, 461))
+    assert np.all(phase[(s < 150) | (s > 460)] == -1)
+    stats = an.phase_stats(tel, lab)
+    assert stats["braking"]["mean"] == pytest.approx(1.0)
+    assert stats["turn_in"]["mean"] == pytest.approx(1.0)  # sqrt(0.6^2 + 0.8^2)
+    assert stats["mid_corner"]["p90"] == pytest.approx(1.2)
+    assert stats["exit"]["n"] == 60
+
+
+def test_turn_stats_inside_outside_front_rear():
+    tel = _corner_telemetry()
+    lab = an.label_phases(tel, (TURN,), 1000.0)
+    (row,) = an.turn_stats(tel, (TURN,), lab)
+    assert row["min_speed"] == pytest.approx(30.0)
+    assert row["mid_abs_steer"] == pytest.approx(np.degrees(0.05))
+    # Window 150-460 m (311 samples); drive torque (outside 300, inside 100 N m) in
+    # the 161 samples after the braking zone (150-299 m), zero before.
+    frac = 161 / 311
+    assert row["drive_torque"]["outside"] == pytest.approx(300.0 * frac)
+    assert row["drive_torque"]["inside"] == pytest.approx(100.0 * frac)
+    assert row["brake_torque"]["front"] == pytest.approx(200.0)
+    assert row["brake_torque"]["rear"] == pytest.approx(600.0)
+    assert row["phases"]["mid_corner"]["mean"] == pytest.approx(1.2)
+
+
+def test_known_corner_sequence_is_detected():
+    length, n = 1400.0, 1400
+    k = np.zeros(n)
+    k[200:280] = 1 / 40.0  # left, 2 rad
+    k[500:600] = -1 / 30.0  # right, 3.3 rad
+    k[800:805] = 1 / 50.0  # a kink of 0.1 rad: not a corner
+    k[1000:1050] = -1 / 60.0  # two right-hand arcs 20 m apart: one corner
+    k[1070:1120] = -1 / 60.0
+    corners = an.detect_corners(k, length)
+    assert [c.direction for c in corners] == ["left", "right", "right"]
+    assert [c.label for c in corners] == ["C1", "C2", "C3"]
+    for c, (lo, hi) in zip(
+        corners, [(200, 280), (500, 600), (1000, 1120)], strict=True
+    ):
+        assert abs(c.start - lo) <= 20 and abs(c.end - hi) <= 20
+        assert c.start <= c.apex <= c.end
+
+
+def test_brondehach_table_matches_its_curvature():
+    track = trk.load("brondehach")
+    a = trk.to_numpy(track)
+    assert float(a["length"]) == pytest.approx(an.BRONDEHACH_LENGTH, abs=0.05)
+    turns = an.BRONDEHACH_TURNS
+    assert [t.label for t in turns] == [
+        "T1",
+        "T2",
+        "T3",
+        "T4",
+        "T5",
+        "T6",
+        "T7",
+        "T8",
+        "SL",
+        "T9",
+    ]
+    starts = [t.start for t in turns]
+    assert starts == sorted(starts)
+    regions = an.detect_corners(a["curvature"], float(a["length"]))
+    assert len(regions) == 13
+    covered = set()
+    for r in regions:
+        owners = [
+            t.label for t in turns if t.start - 1 <= r.start and r.end <= t.end + 1
+        ]
+        assert len(owners) == 1, (r, owners)
+        covered.add(owners[0])
+        assert r.direction == next(t.direction for t in turns if t.label == owners[0])
+    assert covered == {t.label for t in turns}
+    t1, t2 = turns[0], turns[1]
+    assert t1.direction == "right" and t1.start < 200 and t1.end > 300
+    assert t2.direction == "right" and abs(t2.start - 520) < 60
+    assert {t.label for t in turns if t.group == "medium"} == {"T3", "T4", "T8"}
+    for labels in an.GROUPS.values():
+        assert set(labels) <= {t.label for t in turns}
+    assert an.turns_for("brondehach") is turns
+
+
+def test_phase_gain_and_json_safe():
+    a = {"phases": {p: {"mean": 1.25, "p90": 1.5} for p in an.PHASES}}
+    b = {"phases": {p: {"mean": 1.0, "p90": 1.5} for p in an.PHASES}}
+    b["phases"]["exit"] = {"mean": float("nan"), "p90": float("nan")}
+    gain = an.phase_gain(a, b)
+    assert gain["braking"]["mean"] == pytest.approx(25.0)
+    assert gain["braking"]["p90"] == pytest.approx(0.0)
+    assert gain["exit"]["mean"] is None
+    assert an.json_safe({"x": np.float32(np.nan), "y": np.arange(2)}) == {
+        "x": None,
+        "y": [0, 1],
+    }
