@@ -417,6 +417,13 @@ def fig_learning(sources, path: Path) -> Path:
             ls=":",
             label=f"{src.label}: deterministic lap distance",
         )
+    finished = any(
+        np.isfinite(_column(src.metrics, k)).any()
+        for src in sources
+        for k in ("lap_time_explored", "lap_time_exploited")
+    )
+    if not finished:
+        ax.text(0.5, 0.5, "no lap finished yet", transform=ax.transAxes, ha="center")
     ax.set_xlabel("env steps")
     ax.set_ylabel("lap time [s]")
     ax2.set_ylabel("deterministic lap distance [m] (dotted)")
