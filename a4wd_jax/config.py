@@ -98,6 +98,47 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in (
+            "gamma",
+            "gae_lambda",
+            "clip_eps",
+            "ent_coef",
+            "vf_coef",
+            "max_grad_norm",
+            "adam_eps",
+            "lr_start",
+            "lr_end",
+            "lr_horizon",
+            "reward_scale",
+            "skid_factor",
+            "finish_distance",
+            "time_limit",
+            "log_std_init",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+        for name in ("seed", "stagger_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+        if self.clip_value is not None and not (
+            isinstance(self.clip_value, int | float) and self.clip_value > 0
+        ):
+            raise ValueError(f"clip_value must be None or > 0, got {self.clip_value!r}")
+        for name in ("clip_eps", "max_grad_norm", "adam_eps", "reward_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not all(
+            isinstance(w, int) and w > 0 for w in (*self.trunk, *self.value_layers)
+        ):
+            raise ValueError("trunk and value_layers must be positive integer widths")
+        # Step counters are int32 on the device.
+        if self.total_steps + self.iterations_per_call * self.batch_size >= 2**31:
+            raise ValueError(
+                f"total_steps {self.total_steps} is too large: the step counter is "
+                "int32 (at most about 2.1e9 env steps per run)"
+            )
         if self.car not in ("active", "passive"):
             raise ValueError(f"car must be 'active' or 'passive', got {self.car!r}")
         if self.batch_size % self.minibatch_size:
@@ -124,9 +165,14 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
+        """Parse ``to_json``'s output; ValueError on unknown or missing fields."""
         data = json.loads(text)
+        known = {f.name for f in dataclasses.fields(cls)}
+        if set(data) - known:
+            raise ValueError(f"unknown config field(s): {sorted(set(data) - known)}")
         for name in ("trunk", "value_layers"):
-            data[name] = tuple(data[name])
+            if name in data:
+                data[name] = tuple(data[name])
         return cls(**data)
 
 

@@ -14,7 +14,7 @@ The study trained with SB3's PPO; this module reproduces its algorithm (SB3
   gradient's global norm clipped; Adam with ``eps``;
 * the learning rate linear in the training progress
   (``lr_end + (lr_start - lr_end) * progress_remaining``), constant within an
-  iteration as SB3 updates it once per rollout.
+  iteration, and taken after the iteration's rollout as SB3 does.
 
 Shapes: ``[T, B]`` for time x envs in the rollout, ``[N]`` for flattened samples.
 Everything here is pure and jittable; :func:`make_iteration` builds one iteration
@@ -49,8 +49,9 @@ class Transition:
     action: jax.Array  # [B, A] raw Gaussian sample sent to the env
     log_prob: jax.Array  # [B] log pi(action | obs) under the rollout policy
     value: jax.Array  # [B] V(obs) under the rollout policy
-    reward: jax.Array  # [B] env reward, truncation bootstrap added
+    reward: jax.Array  # [B] scaled env reward, truncation bootstrap added
     done: jax.Array  # [B] 1.0 where the episode ended (terminated or truncated)
+    env_reward: jax.Array  # [B] the env's own reward, for logging
 
 
 @pytree_dataclass
@@ -85,8 +86,10 @@ def make_optimizer(config) -> optax.GradientTransformation:
     updates_per_iteration = config.num_epochs * config.num_minibatches
 
     def schedule(count):
+        # SB3 updates its progress after collecting the rollout and before training
+        # on it: iteration k trains at the rate of (k + 1) rollouts done.
         iterations_done = count // updates_per_iteration
-        return learning_rate(iterations_done * config.batch_size, config)
+        return learning_rate((iterations_done + 1) * config.batch_size, config)
 
     return optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm),
@@ -163,8 +166,11 @@ def value_loss(
 
 
 def normalize(advantage: jax.Array) -> jax.Array:
-    """Per-minibatch normalisation, SB3: ``(A - mean) / (std + 1e-8)``."""
-    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+    """Per-minibatch normalisation, SB3: ``(A - mean) / (std + 1e-8)``.
+
+    ``std`` is the sample standard deviation (ddof 1), as torch's ``Tensor.std``.
+    """
+    return (advantage - advantage.mean()) / (advantage.std(ddof=1) + 1e-8)
 
 
 def loss_fn(params, apply_fn, batch: Batch, config) -> tuple[jax.Array, dict]:
@@ -294,7 +300,9 @@ def rollout(env, apply_fn, params, env_state, key, config, shard=_identity):
         )
         reward = config.reward_scale * nxt.reward
         reward = bootstrap_truncation(reward, truncated, final_value, config.gamma)
-        tr = Transition(state.obs, action, log_prob, value, reward, nxt.done)
+        tr = Transition(
+            state.obs, action, log_prob, value, reward, nxt.done, nxt.reward
+        )
         return nxt, (tr, _episode_stats(nxt, nxt.done))
 
     keys = jax.random.split(key, config.rollout_steps)
@@ -334,9 +342,9 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
         metrics = {
             **metrics,
             **stats,
-            "learning_rate": learning_rate(ts.env_steps, config),
-            "reward_mean": jnp.mean(tr.reward) / config.reward_scale,
-            "value_mean": jnp.mean(tr.value),
+            "learning_rate": learning_rate(ts.env_steps + config.batch_size, config),
+            "reward_mean": jnp.mean(tr.env_reward),
+            "value_mean": jnp.mean(tr.value) / config.reward_scale,
             "log_std_mean": jnp.mean(params["params"]["log_std"]),
         }
         new = TrainState(

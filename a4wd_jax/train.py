@@ -350,9 +350,21 @@ def train(
     exploited = {"lap_time_exploited": float("nan"), "eval_distance": float("nan")}
     if resume:
         ts, meta = load_checkpoint(run_dir, ts)
+        if int(meta["iteration"]) != int(ts.iteration):
+            raise TrainingError(
+                f"{run_dir}: checkpoint.json (iteration {meta['iteration']}) does not "
+                f"belong to checkpoint.npz (iteration {int(ts.iteration)})"
+            )
         exploited.update(meta.get("exploited", {}))
-        log = MetricsLog(run_dir, keep_rows=int(meta["iteration"]))
+        log = MetricsLog(run_dir, keep_rows=int(ts.iteration))
+        last_good = run_dir / "checkpoint.npz"
     else:
+        if (run_dir / "checkpoint.npz").exists():
+            raise TrainingError(
+                f"{run_dir} already holds a run: continue it with --resume {run_dir} "
+                "or choose another --out"
+            )
+        last_good = None
         (run_dir / "config.json").write_text(config.to_json())
         log = MetricsLog(run_dir)
 
@@ -386,7 +398,6 @@ def train(
             file=sys.stdout,
         )
     calls = 0
-    last_good = None
     try:
         while int(ts.env_steps) < config.total_steps:
             steps_before = int(ts.env_steps)
@@ -430,7 +441,8 @@ def train(
                 row.update(env_steps_per_s=rate, wall_time=time.time(), **exploited)
                 log.write(row)
             calls += 1
-            if int(ts.iteration) % config.checkpoint_every == 0:
+            every = config.checkpoint_every
+            if (int(ts.iteration) - n_iter) // every != int(ts.iteration) // every:
                 last_good = checkpoint(ts)
             if bar is not None:
                 bar.update(int(ts.env_steps) - steps_before)
@@ -548,7 +560,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         except TrackError as e:
             raise ValueError(str(e)) from None
-    except (ValueError, TrainingError) as e:
+    except (ValueError, TypeError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"done: {int(ts.env_steps)} env steps, run directory {run_dir}")

@@ -64,8 +64,8 @@ def test_value_loss_sb3_clipping_by_hand():
 
 def test_advantage_normalisation():
     a = ppo.normalize(jnp.array([1.0, 2.0, 3.0, 6.0]))
-    # mean 3, population std sqrt((4 + 1 + 0 + 9) / 4) = 1.870829.
-    np.testing.assert_allclose(a, (np.array([1, 2, 3, 6]) - 3) / 1.870829, rtol=1e-5)
+    # mean 3, sample std (torch's, ddof 1) sqrt((4 + 1 + 0 + 9) / 3) = 2.160247.
+    np.testing.assert_allclose(a, (np.array([1, 2, 3, 6]) - 3) / 2.160247, rtol=1e-5)
 
 
 def test_learning_rate_schedule():
@@ -110,6 +110,12 @@ def test_paper_preset_is_spec_section_1():
         cfg.preset("cpu", num_envs=0).validate()
     with pytest.raises(ValueError, match="divide over the 3 devices"):
         cfg.preset("tiny").validate(num_devices=3)
+    with pytest.raises(ValueError, match="gamma must be a number"):
+        cfg.preset("tiny", gamma="abc").validate()
+    with pytest.raises(ValueError, match="clip_value"):
+        cfg.preset("tiny", clip_value="x").validate()
+    with pytest.raises(ValueError, match="int32"):
+        cfg.preset("paper", total_steps=3_000_000_000).validate()
 
 
 def test_config_round_trips_through_json():
