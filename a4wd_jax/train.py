@@ -240,24 +240,51 @@ def load_checkpoint(run_dir: Path, template: ppo.TrainState) -> tuple:
 # Logging
 
 
-class MetricsLog:
-    """metrics.csv (appended on resume) and TensorBoard scalars."""
+def _complete(row: dict) -> bool:
+    """A CSV row that was written whole (a crash can cut the last line short)."""
+    return None not in row.values() and str(row.get("iteration", "")).isdigit()
 
-    def __init__(self, run_dir: Path, keep_rows: int | None = None):
+
+class MetricsLog:
+    """metrics.csv (appended on resume) and TensorBoard scalars.
+
+    On resume (``keep_rows``: the checkpoint's iteration, ``keep_steps``: its env
+    steps) the rows, evaluation summaries and TensorBoard events written after the
+    checkpoint are dropped, so the resumed run's logs read as one uninterrupted run.
+    Only process 0 writes (several hosts).
+    """
+
+    def __init__(
+        self,
+        run_dir: Path,
+        keep_rows: int | None = None,
+        keep_steps: int | None = None,
+    ):
         self.path = run_dir / "metrics.csv"
         self.fields: list[str] | None = None
+        self.enabled = jax.process_index() == 0
+        self.tb = None
+        if not self.enabled:
+            return
         if keep_rows is not None and self.path.exists():
-            # On resume drop rows written after the checkpoint.
             with open(self.path, newline="") as f:
-                rows = list(csv.DictReader(f))
+                rows = [r for r in csv.DictReader(f) if _complete(r)]
             self.fields = list(rows[0].keys()) if rows else None
             rows = [r for r in rows if int(r["iteration"]) <= keep_rows]
             self._rewrite(rows)
-        self.tb = None
+            summary = run_dir / "evals" / "summary.jsonl"
+            if summary.exists():
+                lines = [
+                    line
+                    for line in summary.read_text().splitlines()
+                    if line.strip() and json.loads(line)["env_steps"] <= keep_steps
+                ]
+                summary.write_text("".join(f"{line}\n" for line in lines))
         try:
             from tensorboardX import SummaryWriter
 
-            self.tb = SummaryWriter(str(run_dir / "tb"))
+            purge = None if keep_steps is None else keep_steps + 1
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
         except ImportError:  # pragma: no cover - tensorboardX is a dependency
             pass
 
@@ -272,6 +299,8 @@ class MetricsLog:
         os.replace(tmp, self.path)
 
     def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
         if self.fields is None:
             self.fields = list(row.keys())
             with open(self.path, "w", newline="") as f:
@@ -356,7 +385,9 @@ def train(
                 f"belong to checkpoint.npz (iteration {int(ts.iteration)})"
             )
         exploited.update(meta.get("exploited", {}))
-        log = MetricsLog(run_dir, keep_rows=int(ts.iteration))
+        log = MetricsLog(
+            run_dir, keep_rows=int(ts.iteration), keep_steps=int(ts.env_steps)
+        )
         last_good = run_dir / "checkpoint.npz"
     else:
         if (run_dir / "checkpoint.npz").exists():
@@ -365,7 +396,8 @@ def train(
                 "or choose another --out"
             )
         last_good = None
-        (run_dir / "config.json").write_text(config.to_json())
+        if jax.process_index() == 0:
+            (run_dir / "config.json").write_text(config.to_json())
         log = MetricsLog(run_dir)
 
     def checkpoint(state):
@@ -386,7 +418,7 @@ def train(
 
     old_handler = signal.signal(signal.SIGINT, on_sigint)
     bar = None
-    if progress:
+    if progress and jax.process_index() == 0:
         from tqdm import tqdm
 
         bar = tqdm(
@@ -417,16 +449,19 @@ def train(
                 config.eval_every
             )
             if eval_due:
+                # Every process evaluates (the parameters are global arrays); only
+                # process 0 writes.
                 lap = trainer.evaluate(ts.params)
-                np.savez_compressed(
-                    run_dir / "evals" / f"step_{int(ts.env_steps):012d}.npz",
-                    **lap["telemetry"],
-                )
                 s = lap["summary"]
                 exploited = {
                     "lap_time_exploited": s["lap_time"],
                     "eval_distance": s["distance"],
                 }
+            if eval_due and jax.process_index() == 0:
+                np.savez_compressed(
+                    run_dir / "evals" / f"step_{int(ts.env_steps):012d}.npz",
+                    **lap["telemetry"],
+                )
                 with open(run_dir / "evals" / "summary.jsonl", "a") as f:
                     f.write(json.dumps({"env_steps": int(ts.env_steps), **s}) + "\n")
             first_iteration = int(ts.iteration) - n_iter

@@ -67,12 +67,19 @@ def test_resume_continues_bit_for_bit(oval, tmp_path):
     whole, split = tmp_path / "whole", tmp_path / "split"
     a = train.train(config, whole, progress=False, trainer=trainer)
     train.train(config, split, progress=False, trainer=trainer, stop_after_iterations=3)
-    assert int(np.load(split / "checkpoint.npz")["leaf_00000"].size) >= 0
+    # A crash after the checkpoint: a half-written row and a summary line too many.
+    with open(split / "metrics.csv", "a") as f:
+        f.write("4,512,0.0")
+    with open(split / "evals" / "summary.jsonl", "a") as f:
+        f.write('{"env_steps": 10000000, "finished": false}\n')
     b = train.train(config, split, resume=True, progress=False, trainer=trainer)
     for x, y in zip(
         jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True
     ):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Evaluation summaries written after the checkpoint were dropped on resume.
+    summary = "evals/summary.jsonl"
+    assert (whole / summary).read_text() == (split / summary).read_text()
     skip = {"wall_time", "env_steps_per_s"}
     ra, rb = _rows(whole), _rows(split)
     assert len(ra) == len(rb) == 6
