@@ -77,6 +77,12 @@ class Source:
 
 
 def _latest_lap(run_dir: Path) -> Path:
+    """The lap a run directory stands for.
+
+    ``evaluation/lap_0.npz`` (written by ``a4wd_jax.evaluate``) if present; else the
+    fastest finished deterministic evaluation lap of training (``evals/summary.jsonl``);
+    else the latest evaluation lap.
+    """
     own = run_dir / "evaluation" / "lap_0.npz"
     if own.exists():
         return own
@@ -86,6 +92,18 @@ def _latest_lap(run_dir: Path) -> Path:
             f"{run_dir}: no evaluation/lap_0.npz and no evals/step_*.npz; run "
             f"python -m a4wd_jax.evaluate {run_dir} first"
         )
+    summary = run_dir / "evals" / "summary.jsonl"
+    if summary.exists():
+        finished = [
+            rec
+            for rec in map(json.loads, summary.read_text().splitlines())
+            if rec.get("finished")
+        ]
+        if finished:
+            best = min(finished, key=lambda rec: rec["lap_time"])
+            path = run_dir / "evals" / f"step_{int(best['env_steps']):012d}.npz"
+            if path.exists():
+                return path
     return laps[-1]
 
 
