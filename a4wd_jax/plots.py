@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
+from a4wd_jax.analysis import detect_corners  # noqa: E402
 from a4wd_jax.track import Track, to_numpy  # noqa: E402
 
 
@@ -27,10 +28,11 @@ def detect_turns(
 ) -> list[tuple[float, float, float]]:
     """Turns found from the curvature, numbered in driving order from the start line.
 
-    The curvature is smoothed with a periodic moving average, regions where its
-    magnitude exceeds ``threshold`` are kept, regions of the same sign less than
-    ``merge_gap`` apart are merged, and a region counts as a turn when it turns the
-    car by at least ``min_turn``.
+    The rule is :func:`a4wd_jax.analysis.detect_corners`'s: the curvature is
+    smoothed with a periodic moving average, regions where its magnitude exceeds
+    ``threshold`` are kept, regions of the same sign less than ``merge_gap`` apart
+    are merged, and a region counts as a turn when it turns the car by at least
+    ``min_turn``.
 
     Args:
         track: the track.
@@ -44,45 +46,10 @@ def detect_turns(
         the smoothed |curvature| peaks.
     """
     a = to_numpy(track)
-    n = track.n
-    ds = float(a["length"]) / n
-    k = a["curvature"].astype(np.float64)
-    w = max(int(round(smooth / ds)), 1)
-    kern = np.ones(w) / w
-    ks = np.convolve(np.concatenate([k[-w:], k, k[:w]]), kern, mode="same")[w:-w]
-    on = np.abs(ks) > threshold
-    sign = np.sign(ks)
-    if on.all() or not on.any():
-        return []
-    # Rotate so that index 0 is on a straight; regions then never wrap.
-    shift = int(np.argmin(on))
-    on_r, sg_r, ks_r = np.roll(on, -shift), np.roll(sign, -shift), np.roll(ks, -shift)
-    regions = []
-    i = 0
-    while i < n:
-        if on_r[i]:
-            j = i
-            while j + 1 < n and on_r[j + 1] and sg_r[j + 1] == sg_r[i]:
-                j += 1
-            regions.append([i, j, sg_r[i]])
-            i = j + 1
-        else:
-            i += 1
-    gap = int(round(merge_gap / ds))
-    merged = []
-    for r in regions:
-        if merged and r[2] == merged[-1][2] and r[0] - merged[-1][1] <= gap:
-            merged[-1][1] = r[1]
-        else:
-            merged.append(r)
-    turns = []
-    for i, j, _ in merged:
-        turn = abs(ks_r[i : j + 1].sum() * ds)
-        if turn < min_turn:
-            continue
-        apex = i + int(np.argmax(np.abs(ks_r[i : j + 1])))
-        turns.append(tuple(((q + shift) % n) * ds for q in (i, apex, j)))
-    return sorted(turns, key=lambda t: t[0])
+    corners = detect_corners(
+        a["curvature"], float(a["length"]), threshold, smooth, min_turn, merge_gap
+    )
+    return [(c.start, c.apex, c.end) for c in corners]
 
 
 def track_map(
