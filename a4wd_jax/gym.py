@@ -51,6 +51,14 @@ def _info(state, single: bool = False) -> dict[str, np.ndarray]:
     return info
 
 
+def _fresh_state(adapter, seed: int | None):
+    """Reset an adapter's JAX env with its next key (restarted from ``seed``)."""
+    if seed is not None:
+        adapter._key = jax.random.PRNGKey(seed)
+    adapter._key, key = jax.random.split(adapter._key)
+    return adapter._reset(key)
+
+
 class RacingGymEnv(gymnasium.Env):
     """One racing env as a ``gymnasium.Env`` (no auto-reset: call `reset` when done).
 
@@ -77,10 +85,7 @@ class RacingGymEnv(gymnasium.Env):
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        if seed is not None:
-            self._key = jax.random.PRNGKey(seed)
-        self._key, key = jax.random.split(self._key)
-        self._state = self._reset(key)
+        self._state = _fresh_state(self, seed)
         return np.asarray(self._state.obs), _info(self._state, single=True)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -132,10 +137,7 @@ class RacingVectorEnv(VectorEnv):
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        if seed is not None:
-            self._key = jax.random.PRNGKey(seed)
-        self._key, key = jax.random.split(self._key)
-        self._state = self._reset(key)
+        self._state = _fresh_state(self, seed)
         return np.asarray(self._state.obs), _info(self._state)
 
     def step(self, actions) -> tuple[np.ndarray, ...]:
