@@ -428,6 +428,109 @@ def group_stats(telemetry: dict, turns, labels: dict, groups=None) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------------
+# How the wheels are used: four-wheel braking, fighting wheels, direct yaw moment
+
+HARD_BRAKING = 1.0  # [g] a_x below -this is a hard-braking step
+TORQUE_ON = 10.0  # [N m] a wheel drives / brakes when its torque exceeds this
+WHEEL_Y = (0.84, -0.84, 0.80, -0.80)  # [m] car7-trb1's wheel y (cars.CAR7), FL..RR
+WHEEL_USAGE_KEYS = (
+    "four_wheel_braking",
+    "decel_p95",
+    "drive_and_brake",
+    "yaw_corr",
+    "yaw_corr_front",
+    "yaw_corr_rear",
+) + tuple(f"yaw_moment_{p}" for p in PHASES)
+
+
+def yaw_moment(telemetry: dict, wheel_y=WHEEL_Y) -> dict:
+    """Direct yaw moment of the wheels' longitudinal forces [N m], counter-clockwise +.
+
+    ``M_z = sum_i -y_i F_x,i`` with ``F_x`` in each wheel's frame (the usual direct
+    yaw-control definition; the steered fronts' small lateral lever is left out), i.e.
+    per axle ``(F_x,right - F_x,left) w / 2``: positive when the right wheels push
+    harder, which turns the car left. Torque vectoring into a turn gives ``M_z`` with
+    the sign of the lateral acceleration (``a_y > 0`` in a left turn).
+
+    Returns:
+      ``front``, ``rear``, ``total``: [T] each.
+    """
+    fx = np.asarray(telemetry["fx"], np.float64)
+    m = -fx * np.asarray(wheel_y, np.float64)
+    front, rear = m[:, :2].sum(axis=1), m[:, 2:].sum(axis=1)
+    return {"front": front, "rear": rear, "total": front + rear}
+
+
+def _corr(x: np.ndarray, y: np.ndarray) -> float:
+    if x.size < 3 or np.std(x) == 0.0 or np.std(y) == 0.0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def wheel_usage(telemetry: dict, labels: dict, wheel_y=WHEEL_Y) -> dict:
+    """The study's torque questions, answered by one lap (JSON-ready scalars).
+
+    * ``four_wheel_braking``: share of the hard-braking steps (``a_x < -1 g``) in
+      which all four wheels brake (brake torque > 10 N m); NaN without such steps;
+    * ``decel_p95``: [g] 95th percentile of the deceleration ``-a_x`` over the
+      braking-zone samples (phases braking and turn-in of every turn);
+    * ``drive_and_brake``: share of all steps in which some wheel drives (drive
+      torque > 10 N m) while another brakes;
+    * ``yaw_moment``: :func:`yaw_moment` against the lateral acceleration over the
+      corner samples (any phase): per axle and in total its correlation with
+      ``a_y``, and per phase the mean moment [N m], the mean ``a_y`` [g] and the
+      correlation.
+    """
+    ax = np.asarray(telemetry["ax"], np.float64) / G
+    ay = np.asarray(telemetry["ay"], np.float64) / G
+    brake = np.asarray(telemetry["brake_torque"], np.float64) > TORQUE_ON
+    drive = np.asarray(telemetry["drive_torque"], np.float64) > TORQUE_ON
+    hard = ax < -HARD_BRAKING
+    phase = labels["phase"]
+    zone = (phase == 0) | (phase == 1)
+    corner = phase >= 0
+    mz = yaw_moment(telemetry, wheel_y)
+    per_phase = {}
+    for k, p in enumerate(PHASES):
+        sel = phase == k
+        per_phase[p] = {
+            "n": int(sel.sum()),
+            "moment_mean": _mean(mz["total"][sel]),
+            "ay_mean": _mean(ay[sel]),
+            "corr": _corr(mz["total"][sel], ay[sel]),
+        }
+    return {
+        "hard_braking_steps": int(hard.sum()),
+        "four_wheel_braking": _mean(brake[hard].all(axis=1).astype(float)),
+        "decel_p95": float(np.percentile(-ax[zone], 95)) if zone.any() else np.nan,
+        "drive_and_brake": _mean((drive.any(axis=1) & brake.any(axis=1)).astype(float)),
+        "yaw_moment": {
+            "corr_total": _corr(mz["total"][corner], ay[corner]),
+            "corr_front": _corr(mz["front"][corner], ay[corner]),
+            "corr_rear": _corr(mz["rear"][corner], ay[corner]),
+            "phases": per_phase,
+        },
+    }
+
+
+def wheel_usage_row(usage: dict) -> dict:
+    """:func:`wheel_usage` flattened to the scalars logged per evaluation lap
+    (keys :data:`WHEEL_USAGE_KEYS`)."""
+    y = usage["yaw_moment"]
+    row = {
+        "four_wheel_braking": usage["four_wheel_braking"],
+        "decel_p95": usage["decel_p95"],
+        "drive_and_brake": usage["drive_and_brake"],
+        "yaw_corr": y["corr_total"],
+        "yaw_corr_front": y["corr_front"],
+        "yaw_corr_rear": y["corr_rear"],
+    }
+    for p, v in y["phases"].items():
+        row[f"yaw_moment_{p}"] = v["moment_mean"]
+    return row
+
+
 def lap_summary(telemetry: dict) -> dict:
     """Lap time [s] (NaN if not finished), distance [m], top speed, peak combined g."""
     lap = np.asarray(telemetry["lap_time"], np.float64)
@@ -461,6 +564,7 @@ def analyse(telemetry: dict, turns, length: float, bins: int = 36) -> dict:
         "phases": phase_stats(telemetry, labels),
         "turns": turn_stats(telemetry, turns, labels),
         "groups": group_stats(telemetry, turns, labels),
+        "wheels": wheel_usage(telemetry, labels),
     }
 
 

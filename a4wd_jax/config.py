@@ -16,6 +16,14 @@
   against the progress reward (at 0.01 the policy's spread kept growing). Logged
   rewards and returns stay in the env's units.
 * ``tiny``: a few envs and a small network, for tests.
+
+Every preset sends the env SB3's action, ``clip(sample, -1, 1)``, with the unclipped
+Gaussian sample kept for the log-probability (``policy_dist="clipped_gaussian"``,
+SPEC §1, §5). Options, measured against it in ``experiments/RESULTS.md``:
+``policy_dist="tanh_gaussian"`` or ``"beta"`` (bounded exploration),
+``normalize_obs=True`` (SB3 ``VecNormalize`` on observations), and
+``policy_dist="unclipped_gaussian"`` (the env receives the raw sample: the ablation of
+this project's first trainer, never a default).
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
+
+from a4wd_jax.distributions import KINDS
 
 PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
 
@@ -66,6 +76,10 @@ class TrainConfig:
     trunk: tuple[int, ...] = (128, 128)
     value_layers: tuple[int, ...] = (128,)
     log_std_init: float = 0.0
+    # Action distribution and observation normalisation (a4wd_jax.distributions,
+    # a4wd_jax.normalization).
+    policy_dist: str = "clipped_gaussian"
+    normalize_obs: bool = False
     # Run.
     total_steps: int = 20_000_000  # [env steps]
     seed: int = 0
@@ -139,6 +153,15 @@ class TrainConfig:
                 f"total_steps {self.total_steps} is too large: the step counter is "
                 "int32 (at most about 2.1e9 env steps per run)"
             )
+        if self.policy_dist not in KINDS:
+            raise ValueError(
+                f"policy_dist must be one of {KINDS}, got {self.policy_dist!r}"
+            )
+        for name in ("normalize_obs", "normalize_advantage"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"{name} must be true or false, got {getattr(self, name)!r}"
+                )
         if self.car not in ("active", "passive"):
             raise ValueError(f"car must be 'active' or 'passive', got {self.car!r}")
         if self.batch_size % self.minibatch_size:

@@ -686,6 +686,13 @@ class RacingEnv(Env):
         return dynamics.action_size(self.params)
 
     @property
+    def action_names(self) -> tuple[str, ...]:
+        """Names of the action's components, in order (for logs)."""
+        if self.action_size == 5:
+            return ("steer", "FL", "FR", "RL", "RR")
+        return ("steer", "pedal")
+
+    @property
     def backend(self) -> str:
         return "a4wd_jax"
 

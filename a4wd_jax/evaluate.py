@@ -1,9 +1,9 @@
 """Deterministic laps of a trained policy: ``python -m a4wd_jax.evaluate RUN_DIR``.
 
-Restores the parameters of a run's checkpoint with the run's own configuration
-(``config.json``), drives ``--laps`` episodes with the deterministic action (the mean
-of the policy's Gaussian, SPEC §1) and writes to ``--out`` (default
-``RUN_DIR/evaluation``):
+Restores a policy of a run with the run's own configuration (``config.json``), drives
+``--laps`` episodes with the deterministic action (SPEC §1: the Gaussian's mean,
+clipped or squashed, or the Beta's mean; :func:`a4wd_jax.distributions.mode_action`)
+and writes to ``--out`` (default ``RUN_DIR/evaluation``):
 
 * ``lap_{i}.npz``: the full telemetry of lap ``i`` (SPEC §4.2, every agent step that
   counts; per-wheel arrays ``[T, 4]`` in the order FL, FR, RL, RR);
@@ -14,8 +14,17 @@ Lap ``i`` resets the env with key ``PRNGKey(i)``: with the standing start the la
 identical (the policy and the physics are deterministic); with ``start="random"`` each
 lap starts elsewhere.
 
-The training run keeps one checkpoint (``checkpoint.npz``, the latest); ``--checkpoint
-DIR`` reads ``DIR/checkpoint.npz`` instead (e.g. a copy kept from an earlier step).
+``--checkpoint`` picks the policy (SPEC §6):
+
+* ``best`` (default): ``best_policy.msgpack``, the policy of the run's fastest
+  deterministic evaluation lap; a run without a finished evaluation lap falls back to
+  ``latest`` and says so;
+* ``latest``: ``policy.msgpack`` of the latest checkpoint (runs older than the policy
+  exports: the whole training state in ``checkpoint.npz``);
+* a path: a policy export (``.msgpack``) or a folder holding one of the above.
+
+The best of some 200 evaluations is an optimistic estimate of a policy's lap: report
+the ``latest`` lap beside it.
 """
 
 from __future__ import annotations
@@ -39,35 +48,82 @@ def load_config(run_dir: Path) -> TrainConfig:
     return TrainConfig.from_json(path.read_text())
 
 
-def restore(run_dir: Path, checkpoint: str = "latest"):
-    """(trainer, params, checkpoint metadata) of a run directory.
+def _templates(trainer):
+    """Shapes of the network's parameters and of the observation statistics."""
+    from a4wd_jax import normalization as obs_norm
 
-    The training-state template comes from ``jax.eval_shape`` of the trainer's
-    ``init`` (shapes and dtypes only), so no env batch is built or staggered.
-    """
-    from a4wd_jax import train
+    obs = jax.ShapeDtypeStruct((1, trainer.env.observation_size), np.float32)
+    params = jax.eval_shape(trainer.model.init, jax.random.PRNGKey(0), obs)
+    return params, obs_norm.init(trainer.env.observation_size)
 
-    run_dir = Path(run_dir)
-    config = load_config(run_dir)
-    trainer = train.Trainer(config)
-    ckpt_dir = run_dir if checkpoint == "latest" else Path(checkpoint)
-    if not (ckpt_dir / "checkpoint.npz").exists():
-        raise FileNotFoundError(
-            f"no checkpoint.npz in {ckpt_dir} (--checkpoint takes 'latest' or a "
-            "folder holding checkpoint.npz and checkpoint.json)"
-        )
+
+def _from_state_checkpoint(trainer, folder: Path):
+    """(params, obs_stats, meta) from a whole-state ``checkpoint.npz``."""
+    from a4wd_jax import checkpoint as ckpt
+
+    config = trainer.config
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     shapes = jax.eval_shape(trainer._init_state, jax.random.PRNGKey(config.seed))
     template = jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), shapes
     )
-    ts, meta = train.load_checkpoint(ckpt_dir, template)
-    return trainer, ts.params, meta
+    ts, meta = ckpt.load_checkpoint(folder, template)
+    return ts.params, ts.obs_stats, meta
+
+
+def resolve_checkpoint(run_dir: Path, checkpoint: str) -> tuple[Path, str]:
+    """The file to read for ``--checkpoint`` and a label of what it is.
+
+    Raises:
+      FileNotFoundError: nothing to read there (the message lists what was tried).
+    """
+    from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
+
+    run_dir = Path(run_dir)
+    if checkpoint == "best":
+        if (run_dir / BEST_POLICY).exists():
+            return run_dir / BEST_POLICY, "best"
+        checkpoint, note = "latest", "latest (no finished evaluation lap, so no best)"
+    else:
+        note = checkpoint
+    folder = run_dir if checkpoint == "latest" else Path(checkpoint)
+    if folder.suffix == ".msgpack" and folder.is_file():
+        return folder, note
+    for name in (LATEST_POLICY, "checkpoint.npz"):
+        if (folder / name).exists():
+            return folder / name, note
+    raise FileNotFoundError(
+        f"no policy in {folder}: --checkpoint takes 'best', 'latest', a .msgpack "
+        f"policy or a folder holding {LATEST_POLICY} or checkpoint.npz"
+    )
+
+
+def restore(run_dir: Path, checkpoint: str = "best"):
+    """(trainer, params, obs_stats, metadata, label) of a run's policy.
+
+    Templates come from ``jax.eval_shape`` (shapes and dtypes only), so no env batch is
+    built or staggered.
+    """
+    from a4wd_jax import checkpoint as ckpt
+    from a4wd_jax import train
+
+    run_dir = Path(run_dir)
+    config = load_config(run_dir)
+    trainer = train.Trainer(config)
+    path, label = resolve_checkpoint(run_dir, checkpoint)
+    if path.name == "checkpoint.npz":
+        params, stats, meta = _from_state_checkpoint(trainer, path.parent)
+    else:
+        params_t, stats_t = _templates(trainer)
+        params, stats, meta = ckpt.load_policy(
+            path, params_t, stats_t, config.policy_dist
+        )
+    return trainer, params, stats, meta, label
 
 
 def evaluate(
     run_dir: str | Path,
-    checkpoint: str = "latest",
+    checkpoint: str = "best",
     laps: int = 1,
     out: str | Path | None = None,
 ) -> dict:
@@ -75,10 +131,10 @@ def evaluate(
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "evaluation"
     out.mkdir(parents=True, exist_ok=True)
-    trainer, params, meta = restore(run_dir, checkpoint)
+    trainer, params, obs_stats, meta, label = restore(run_dir, checkpoint)
     rows = []
     for i in range(laps):
-        lap = trainer.evaluate(params, seed=i)
+        lap = trainer.evaluate(params, obs_stats, seed=i)
         tel = lap["telemetry"]
         path = out / f"lap_{i}.npz"
         np.savez_compressed(path, **tel)
@@ -94,7 +150,7 @@ def evaluate(
         )
     summary = {
         "run_dir": str(run_dir),
-        "checkpoint": checkpoint,
+        "checkpoint": label,
         "car": trainer.config.car,
         "track": trainer.config.track,
         "env_steps": int(meta.get("env_steps", -1)),
@@ -116,8 +172,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_dir", help="training run directory (config.json, checkpoint)")
     p.add_argument(
         "--checkpoint",
-        default="latest",
-        help="'latest' (RUN_DIR/checkpoint.npz) or a folder with checkpoint.npz",
+        default="best",
+        help="'best' (the fastest evaluation lap's policy, default), 'latest', a "
+        ".msgpack policy or a folder holding one",
     )
     p.add_argument("--laps", type=int, default=1, help="number of laps (default 1)")
     p.add_argument("--out", help="output folder (default RUN_DIR/evaluation)")
@@ -129,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    print(f"{summary['checkpoint']} policy, {summary['env_steps']} env steps")
     for row in summary["laps"]:
         lap = f"{row['lap_time']:.2f} s" if row["finished"] else "not finished"
         print(

@@ -1,11 +1,19 @@
 """The paper's actor-critic network (flax), with Stable-Baselines3's initialisation.
 
 One MLP (Bári & Palkovics 2025, "Network"): a shared trunk of ReLU layers (300, 600,
-600) feeds a linear head for the policy mean and, through one more 600-unit ReLU layer
-of its own, a linear value head. The policy is a diagonal Gaussian with a
-state-independent log standard deviation initialised to 0 (SB3 ``log_std_init``).
-Weights are orthogonal with SB3's gains (``ActorCriticPolicy.init_weights``): sqrt(2)
-for hidden layers, 0.01 for the policy head, 1 for the value head; biases 0.
+600) feeds a linear policy head and, through one more 600-unit ReLU layer of its own,
+a linear value head. Weights are orthogonal with SB3's gains
+(``ActorCritic.init_weights``): sqrt(2) for hidden layers, 0.01 for the policy head, 1
+for the value head; biases 0.
+
+The policy head's output depends on the action distribution
+(:mod:`a4wd_jax.distributions`), but its shape does not: ``head [..., 2A]``.
+
+* Gaussian kinds (SB3): the head's ``A`` means, then a state-independent log standard
+  deviation (a parameter ``log_std`` initialised to ``log_std_init``, SB3's
+  ``log_std_init`` = 0) broadcast over the batch.
+* ``beta``: ``2 A`` state-dependent outputs, the raw alpha and beta (0.01 gain: at
+  initialisation alpha = beta ~ 1 + softplus(0) = 1.69, a symmetric bell on [-1, 1]).
 """
 
 from __future__ import annotations
@@ -17,27 +25,27 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-_LOG_2PI = math.log(2.0 * math.pi)
-
 
 class ActorCritic(nn.Module):
     """Shared-trunk actor-critic.
 
     Attributes:
-      action_size: number of action components.
+      action_size: number of action components ``A``.
       trunk: widths of the shared ReLU layers (paper: 300, 600, 600).
       value_layers: widths of the value branch's own ReLU layers (paper: 600).
-      log_std_init: initial log standard deviation of the policy.
+      log_std_init: initial log standard deviation of the Gaussian policies.
+      policy_dist: one of :data:`a4wd_jax.distributions.KINDS`.
     """
 
     action_size: int
     trunk: Sequence[int] = (300, 600, 600)
     value_layers: Sequence[int] = (600,)
     log_std_init: float = 0.0
+    policy_dist: str = "clipped_gaussian"
 
     @nn.compact
-    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Args: obs [..., obs]. Returns: mean [..., A], log_std [A], value [...]."""
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Args: obs [..., obs]. Returns: policy head [..., 2A], value [...]."""
         hidden = nn.initializers.orthogonal(math.sqrt(2.0))
         zeros = nn.initializers.zeros
         x = obs
@@ -47,12 +55,22 @@ class ActorCritic(nn.Module):
                     x
                 )
             )
-        mean = nn.Dense(
-            self.action_size,
+        beta = self.policy_dist == "beta"
+        head = nn.Dense(
+            2 * self.action_size if beta else self.action_size,
             kernel_init=nn.initializers.orthogonal(0.01),
             bias_init=zeros,
             name="policy_head",
         )(x)
+        if not beta:
+            log_std = self.param(
+                "log_std",
+                nn.initializers.constant(self.log_std_init),
+                (self.action_size,),
+            )
+            head = jnp.concatenate(
+                [head, jnp.broadcast_to(log_std, head.shape).astype(head.dtype)], -1
+            )
         v = x
         for i, width in enumerate(self.value_layers):
             v = nn.relu(
@@ -66,18 +84,4 @@ class ActorCritic(nn.Module):
             bias_init=zeros,
             name="value_head",
         )(v)[..., 0]
-        log_std = self.param(
-            "log_std", nn.initializers.constant(self.log_std_init), (self.action_size,)
-        )
-        return mean, log_std, value
-
-
-def gaussian_log_prob(x: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
-    """Log density of a diagonal Gaussian, summed over the last axis."""
-    z = (x - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z * z - log_std - 0.5 * _LOG_2PI, axis=-1)
-
-
-def gaussian_entropy(log_std: jax.Array) -> jax.Array:
-    """Entropy of a diagonal Gaussian: sum(0.5 + 0.5 log(2 pi) + log_std)."""
-    return jnp.sum(0.5 + 0.5 * _LOG_2PI + log_std, axis=-1)
+        return head, value

@@ -3,8 +3,12 @@
 The study trained with SB3's PPO; this module reproduces its algorithm (SB3
 ``PPO.train``, ``RolloutBuffer.compute_returns_and_advantage``, ``OnPolicyAlgorithm``):
 
-* Gaussian samples go to the environment unclipped (the env clips them for the car
-  and charges Eq. 2 on what it receives);
+* the action path of SB3's ``collect_rollouts``: the policy's sample is stored for the
+  log-probability and the env receives ``clip(sample, -1, 1)`` (``policy_dist =
+  "clipped_gaussian"``, every preset's default); bounded distributions and the
+  unclipped ablation are options (:mod:`a4wd_jax.distributions`);
+* optional observation normalisation as SB3's ``VecNormalize``
+  (:mod:`a4wd_jax.normalization`): the buffer holds the normalised observations;
 * a time-limit truncation is bootstrapped by adding ``gamma V(final_obs)`` to that
   step's reward (SB3 ``_update_info_buffer`` / ``collect_rollouts``), and every episode
   end (termination or truncation) cuts the GAE recursion;
@@ -31,7 +35,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from a4wd_jax.networks import gaussian_entropy, gaussian_log_prob
+from a4wd_jax import distributions as dist
+from a4wd_jax import normalization as obs_norm
 from a4wd_jax.pytree import pytree_dataclass
 
 Identity = Callable[[Any], Any]
@@ -45,8 +50,8 @@ def _identity(x):
 class Transition:
     """One rollout step of every env, ``[B, ...]`` (``[T, B, ...]`` stacked)."""
 
-    obs: jax.Array  # [B, obs] observation the action was chosen on
-    action: jax.Array  # [B, A] raw Gaussian sample sent to the env
+    obs: jax.Array  # [B, obs] observation the action was chosen on (normalised)
+    action: jax.Array  # [B, A] the stored sample (distributions.sample)
     log_prob: jax.Array  # [B] log pi(action | obs) under the rollout policy
     value: jax.Array  # [B] V(obs) under the rollout policy
     reward: jax.Array  # [B] scaled env reward, truncation bootstrap added
@@ -173,20 +178,21 @@ def normalize(advantage: jax.Array) -> jax.Array:
     return (advantage - advantage.mean()) / (advantage.std(ddof=1) + 1e-8)
 
 
-def loss_fn(params, apply_fn, batch: Batch, config) -> tuple[jax.Array, dict]:
+def loss_fn(params, apply_fn, batch: Batch, config, key) -> tuple[jax.Array, dict]:
     """Total PPO loss of a minibatch and its terms.
 
-    ``loss = policy + vf_coef * value - ent_coef * entropy`` (SB3).
+    ``loss = policy + vf_coef * value - ent_coef * entropy`` (SB3). ``key`` draws the
+    sample of the tanh-squashed entropy estimate (unused by the other kinds).
     """
-    mean, log_std, value = apply_fn(params, batch.obs)
-    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    head, value = apply_fn(params, batch.obs)
+    log_prob = dist.log_prob(config.policy_dist, head, batch.action)
     ratio = jnp.exp(log_prob - batch.log_prob)
     advantage = batch.advantage
     if config.normalize_advantage:
         advantage = normalize(advantage)
     pg = policy_loss(ratio, advantage, config.clip_eps)
     vf = value_loss(value, batch.value, batch.returns, config.clip_value)
-    entropy = jnp.mean(gaussian_entropy(log_std))
+    entropy = jnp.mean(dist.entropy(config.policy_dist, head, key))
     loss = pg + config.vf_coef * vf - config.ent_coef * entropy
     metrics = {
         "loss": loss,
@@ -199,9 +205,14 @@ def loss_fn(params, apply_fn, batch: Batch, config) -> tuple[jax.Array, dict]:
     return loss, metrics
 
 
-def minibatch_step(params, opt_state, batch: Batch, apply_fn, optimizer, config):
+def minibatch_step(
+    params, opt_state, batch: Batch, apply_fn, optimizer, config, key=None
+):
     """One gradient step on a minibatch. Returns (params, opt_state, metrics)."""
-    grads, metrics = jax.grad(loss_fn, has_aux=True)(params, apply_fn, batch, config)
+    key = jax.random.PRNGKey(0) if key is None else key
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(
+        params, apply_fn, batch, config, key
+    )
     metrics["grad_norm"] = optax.tree.norm(grads)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, metrics
@@ -221,17 +232,20 @@ def epoch(
       (params, opt_state, metrics averaged over the minibatches).
     """
     n_mb, mb = config.num_minibatches, config.minibatch_size
-    perm = jax.random.permutation(key, config.batch_size)[: n_mb * mb]
+    k_perm, k_ent = jax.random.split(key)
+    perm = jax.random.permutation(k_perm, config.batch_size)[: n_mb * mb]
     minibatches = jax.tree_util.tree_map(
         lambda x: x[perm].reshape((n_mb, mb) + x.shape[1:]), data
     )
 
-    def body(carry, batch):
+    def body(carry, xs):
         p, o = carry
-        p, o, m = minibatch_step(p, o, shard(batch), apply_fn, optimizer, config)
+        batch, k = xs
+        p, o, m = minibatch_step(p, o, shard(batch), apply_fn, optimizer, config, k)
         return (p, o), m
 
-    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), minibatches)
+    xs = (minibatches, jax.random.split(k_ent, n_mb))
+    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), xs)
     return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
 
@@ -257,6 +271,7 @@ class TrainState:
     params: Any
     opt_state: Any
     env_state: Any  # the batched, auto-resetting env's State
+    obs_stats: obs_norm.RunningStats  # observation statistics (normalize_obs)
     key: jax.Array
     env_steps: jax.Array  # int, env steps done
     iteration: jax.Array  # int, iterations done
@@ -277,41 +292,81 @@ def _episode_stats(state, done) -> dict:
     }
 
 
-def rollout(env, apply_fn, params, env_state, key, config, shard=_identity):
-    """``rollout_steps`` steps of every env with Gaussian samples (``lax.scan``).
+def observe(stats: obs_norm.RunningStats, obs: jax.Array, config) -> jax.Array:
+    """The policy's input: ``obs`` normalised with ``stats`` if ``normalize_obs``."""
+    return obs_norm.normalize(stats, obs) if config.normalize_obs else obs
+
+
+def act(apply_fn, params, obs: jax.Array, key, config):
+    """Sample the policy on (already normalised) ``obs``.
 
     Returns:
-      (env_state, transitions [T, B], last_value [B], episode statistics summed over
-      the rollout).
+      (stored sample [B, A], env action [B, A], log pi [B], value [B], head).
+    """
+    head, value = apply_fn(params, obs)
+    x = dist.sample(config.policy_dist, head, key)
+    return (
+        x,
+        dist.to_action(config.policy_dist, x),
+        dist.log_prob(config.policy_dist, head, x),
+        value,
+        head,
+    )
+
+
+def action_stats(head: jax.Array, action: jax.Array, config) -> dict:
+    """Per action component ``[A]``: the policy's spread and the saturated share."""
+    std = dist.action_std(config.policy_dist, head)
+    return {
+        "policy_std": jnp.mean(std.reshape(-1, std.shape[-1]), axis=0),
+        "saturated": jnp.mean(
+            (jnp.abs(action) > dist.SATURATED).reshape(-1, action.shape[-1]), axis=0
+        ),
+    }
+
+
+def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_identity):
+    """``rollout_steps`` steps of every env with sampled actions (``lax.scan``).
+
+    With ``normalize_obs`` each step first merges the observations it acts on into
+    ``obs_stats`` and then normalises them (SB3 ``VecNormalize``).
+
+    Returns:
+      (env_state, obs_stats, transitions [T, B], last_value [B], statistics: episode
+      sums over the rollout and the action statistics of :func:`action_stats`).
     """
 
-    def body(state, k):
-        mean, log_std, value = apply_fn(params, state.obs)
-        noise = jax.random.normal(k, mean.shape, mean.dtype)
-        action = mean + jnp.exp(log_std) * noise
-        log_prob = gaussian_log_prob(action, mean, log_std)
+    def body(carry, k):
+        state, stats = carry
+        if config.normalize_obs:
+            stats = obs_norm.update(stats, state.obs)
+        obs = observe(stats, state.obs, config)
+        sample, action, log_prob, value, head = act(apply_fn, params, obs, k, config)
         nxt = shard(env.step(state, action))
         truncated = nxt.info["truncation"] * nxt.done
         # V(final_obs) only matters on truncated steps: skip the forward pass otherwise.
         final_value = jax.lax.cond(
             jnp.any(truncated > 0),
-            lambda: apply_fn(params, nxt.info["final_obs"])[2],
+            lambda: apply_fn(params, observe(stats, nxt.info["final_obs"], config))[1],
             lambda: jnp.zeros_like(value),
         )
         reward = config.reward_scale * nxt.reward
         reward = bootstrap_truncation(reward, truncated, final_value, config.gamma)
-        tr = Transition(
-            state.obs, action, log_prob, value, reward, nxt.done, nxt.reward
-        )
-        return nxt, (tr, _episode_stats(nxt, nxt.done))
+        tr = Transition(obs, sample, log_prob, value, reward, nxt.done, nxt.reward)
+        stats_t = _episode_stats(nxt, nxt.done) | action_stats(head, action, config)
+        return (nxt, stats), (tr, stats_t)
 
     keys = jax.random.split(key, config.rollout_steps)
-    env_state, (transitions, stats) = jax.lax.scan(body, env_state, keys)
-    last_value = apply_fn(params, env_state.obs)[2]
+    (env_state, obs_stats), (transitions, stats) = jax.lax.scan(
+        body, (env_state, obs_stats), keys
+    )
+    last_value = apply_fn(params, observe(obs_stats, env_state.obs, config))[1]
+    reduce = {"policy_std": jnp.mean, "saturated": jnp.mean}
     stats = {
-        k: (jnp.min(v) if k.endswith("_min") else jnp.sum(v)) for k, v in stats.items()
+        k: reduce.get(k, jnp.min if k.endswith("_min") else jnp.sum)(v, axis=0)
+        for k, v in stats.items()
     }
-    return env_state, transitions, last_value, stats
+    return env_state, obs_stats, transitions, last_value, stats
 
 
 def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
@@ -319,8 +374,8 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
 
     def iteration(ts: TrainState):
         key, k_roll, k_upd = jax.random.split(ts.key, 3)
-        env_state, tr, last_value, stats = rollout(
-            env, apply_fn, ts.params, ts.env_state, k_roll, config, shard
+        env_state, obs_stats, tr, last_value, stats = rollout(
+            env, apply_fn, ts.params, ts.env_state, ts.obs_stats, k_roll, config, shard
         )
         advantage, returns = compute_gae(
             tr.reward, tr.value, tr.done, last_value, config.gamma, config.gae_lambda
@@ -345,12 +400,12 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
             "learning_rate": learning_rate(ts.env_steps + config.batch_size, config),
             "reward_mean": jnp.mean(tr.env_reward),
             "value_mean": jnp.mean(tr.value) / config.reward_scale,
-            "log_std_mean": jnp.mean(params["params"]["log_std"]),
         }
         new = TrainState(
             params=params,
             opt_state=opt_state,
             env_state=env_state,
+            obs_stats=obs_stats,
             key=key,
             env_steps=ts.env_steps + config.batch_size,
             iteration=ts.iteration + 1,
@@ -360,15 +415,16 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
     return iteration
 
 
-def stagger(env, apply_fn, params, env_state, key, steps: int, shard=_identity):
+def stagger(env, apply_fn, params, env_state, obs_stats, key, config, shard=_identity):
     """Desynchronise the envs before training (SPEC §5).
 
-    Every env runs the initial policy (sampled actions); env ``i`` only starts moving
-    after a random offset ``o_i ~ U{0, ..., steps - 1}`` and is held before it, so
-    after ``steps`` steps the envs are spread over ``steps`` different moments of
-    their episodes (auto-reset keeps them going) instead of all standing on the start
-    line together.
+    Every env runs the initial policy (sampled actions, ``obs_stats`` frozen); env
+    ``i`` only starts moving after a random offset ``o_i ~ U{0, ..., steps - 1}``
+    (``steps = config.stagger_steps``) and is held before it, so after ``steps``
+    steps the envs are spread over ``steps`` different moments of their episodes
+    (auto-reset keeps them going) instead of all standing on the start line together.
     """
+    steps = config.stagger_steps
     if steps <= 0:
         return env_state
     n = env_state.obs.shape[0]
@@ -377,8 +433,8 @@ def stagger(env, apply_fn, params, env_state, key, steps: int, shard=_identity):
 
     def body(state, x):
         t, k = x
-        mean, log_std, _ = apply_fn(params, state.obs)
-        action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+        obs = observe(obs_stats, state.obs, config)
+        action = act(apply_fn, params, obs, k, config)[1]
         nxt = shard(env.step(state, action))
         move = t >= offset
 

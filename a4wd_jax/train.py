@@ -41,7 +41,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from a4wd_jax import ppo, wrappers
+from a4wd_jax import analysis, ppo, wrappers
+from a4wd_jax import checkpoint as ckpt
+from a4wd_jax import distributions as dist
+from a4wd_jax import normalization as obs_norm
 from a4wd_jax.config import PRESETS, TrainConfig, preset
 from a4wd_jax.networks import ActorCritic
 
@@ -75,6 +78,7 @@ def build_model(config: TrainConfig, action_size: int) -> ActorCritic:
         trunk=tuple(config.trunk),
         value_layers=tuple(config.value_layers),
         log_std_init=config.log_std_init,
+        policy_dist=config.policy_dist,
     )
 
 
@@ -125,20 +129,23 @@ class Trainer:
         k_param, k_env, k_stagger, k_train = jax.random.split(key, 4)
         obs = jnp.zeros((1, self.env.observation_size))
         params = self.model.init(k_param, obs)
+        obs_stats = obs_norm.init(self.env.observation_size)
         env_state = self.shard(self.batched_env.reset(k_env))
         env_state = ppo.stagger(
             self.batched_env,
             self.model.apply,
             params,
             env_state,
+            obs_stats,
             k_stagger,
-            config.stagger_steps,
+            config,
             self.shard,
         )
         return ppo.TrainState(
             params=params,
             opt_state=self.optimizer.init(params),
             env_state=env_state,
+            obs_stats=obs_stats,
             key=k_train,
             env_steps=jnp.asarray(0, jnp.int32),
             iteration=jnp.asarray(0, jnp.int32),
@@ -154,18 +161,36 @@ class Trainer:
         """
         return self._chunk(ts)
 
-    def _eval_lap(self, params, key):
-        """A deterministic episode (the policy's mean action) of the single env."""
+    def _eval_lap(self, params, obs_stats, key):
+        """A deterministic episode (the policy's deterministic action) of one env."""
+        kind = self.config.policy_dist
 
         def act(state):
-            return self.model.apply(params, state.obs)[0]
+            obs = ppo.observe(obs_stats, state.obs, self.config)
+            return dist.mode_action(kind, self.model.apply(params, obs)[0])
 
         return wrappers.run_episode(self.env, act, key)
 
-    def evaluate(self, params, seed: int = 0) -> dict:
-        """Drive one deterministic lap; returns the telemetry and a summary."""
+    def turns(self):
+        """The track's turns for lap analysis (brondehach's table, else detected)."""
+        if not hasattr(self, "_turns"):
+            from a4wd_jax import track as trk
+
+            a = trk.to_numpy(self.env.track)
+            self._turns = analysis.turns_for(
+                self.env.track.name, a["curvature"], float(a["length"])
+            )
+            self._length = float(a["length"])
+        return self._turns, self._length
+
+    def evaluate(self, params, obs_stats, seed: int = 0) -> dict:
+        """Drive one deterministic lap; returns the telemetry and a summary.
+
+        The summary has the lap (finished, lap time, distance, steps, reason) and the
+        wheel-usage figures of :func:`a4wd_jax.analysis.wheel_usage_row`.
+        """
         telemetry, metrics, alive = jax.device_get(
-            self._eval(params, jax.random.PRNGKey(seed))
+            self._eval(params, obs_stats, jax.random.PRNGKey(seed))
         )
         keep = np.asarray(alive, bool)
         telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
@@ -179,61 +204,41 @@ class Trainer:
             "steps": int(keep.sum()),
             "reason": reasons[0] if reasons else "time_limit",
         }
+        if keep.any():
+            turns, length = self.turns()
+            labels = analysis.label_phases(telemetry, turns, length)
+            wheel_y = np.asarray(self.env.params.wheel_y)
+            usage = analysis.wheel_usage(telemetry, labels, wheel_y)
+            summary.update(analysis.wheel_usage_row(usage))
         return {"telemetry": telemetry, "summary": summary}
 
 
 # ------------------------------------------------------------------------------------
-# Checkpoints
+# Checkpoints (formats: a4wd_jax.checkpoint)
+
+BEST_POLICY = "best_policy.msgpack"  # the fastest deterministic lap's policy
+LATEST_POLICY = "policy.msgpack"  # the policy of the latest checkpoint
 
 
-def save_checkpoint(run_dir: Path, ts: ppo.TrainState, extra: dict) -> Path:
-    """Write the whole training state atomically (temporary file, then rename)."""
-    leaves = jax.tree_util.tree_leaves(ts)
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        leaves = [multihost_utils.process_allgather(x, tiled=True) for x in leaves]
-    arrays = {
-        f"leaf_{i:05d}": np.asarray(jax.device_get(x)) for i, x in enumerate(leaves)
-    }
-    if jax.process_index() != 0:
-        return run_dir / "checkpoint.npz"
-    path = run_dir / "checkpoint.npz"
-    tmp = run_dir / "checkpoint.tmp.npz"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    meta = {"num_leaves": len(arrays), **extra}
-    tmp_meta = run_dir / "checkpoint.tmp.json"
-    tmp_meta.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, path)
-    os.replace(tmp_meta, run_dir / "checkpoint.json")
-    return path
+def no_evaluation() -> dict:
+    """The evaluation columns of a metrics row before the first evaluation lap."""
+    keys = ("lap_time_exploited", "eval_distance", *analysis.WHEEL_USAGE_KEYS)
+    return dict.fromkeys(keys, float("nan"))
 
 
-def load_checkpoint(run_dir: Path, template: ppo.TrainState) -> tuple:
-    """Restore a state with the template's structure, shapes, dtypes and shardings."""
-    path = run_dir / "checkpoint.npz"
+def best_lap(run_dir: Path) -> float:
+    """[s] the lap time of ``run_dir``'s best-lap policy (inf if there is none)."""
+    path = run_dir / BEST_POLICY
     if not path.exists():
-        raise TrainingError(f"no checkpoint in {run_dir} (expected {path.name})")
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-    with np.load(path) as data:
-        stored = [data[f"leaf_{i:05d}"] for i in range(len(data.files))]
-    if len(stored) != len(leaves):
-        raise TrainingError(
-            f"{path}: {len(stored)} arrays, the configuration needs {len(leaves)}"
-        )
-    restored = []
-    for i, (value, ref) in enumerate(zip(stored, leaves, strict=True)):
-        if value.shape != ref.shape or value.dtype != ref.dtype:
-            raise TrainingError(
-                f"{path}: array {i} is {value.dtype}{list(value.shape)}, "
-                f"expected {ref.dtype}{list(ref.shape)}"
-            )
-        restored.append(jax.device_put(value, ref.sharding))
-    meta = json.loads((run_dir / "checkpoint.json").read_text())
-    return jax.tree_util.tree_unflatten(treedef, restored), meta
+        return math.inf
+    from flax import serialization
+
+    try:
+        record = serialization.msgpack_restore(path.read_bytes())
+        lap = json.loads(record["meta"])["lap_time"]
+    except Exception as e:
+        raise ckpt.CheckpointError(f"{path}: not a policy export ({e})") from None
+    return math.inf if lap is None else float(lap)
 
 
 # ------------------------------------------------------------------------------------
@@ -327,8 +332,21 @@ def _finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _row(config, it_metrics: dict, i: int, iteration: int, env_steps: int) -> dict:
-    m = {k: float(np.asarray(v)[i]) for k, v in it_metrics.items()}
+def _row(it_metrics: dict, i: int, iteration: int, env_steps: int, names) -> dict:
+    """One metrics row of iteration ``i`` of a compiled call.
+
+    Per-component arrays (``policy_std``, ``saturated``) become one column per action
+    component, ``policy_std_<name>`` (the distribution's spread, see
+    :func:`a4wd_jax.distributions.action_std`) and ``saturated_<name>`` (share of
+    sampled env actions with ``|a| > 0.99``).
+    """
+    m = {}
+    for k, v in it_metrics.items():
+        v = np.asarray(v)[i]
+        if v.ndim:
+            m.update({f"{k}_{n}": float(x) for n, x in zip(names, v, strict=True)})
+        else:
+            m[k] = float(v)
     laps = m.pop("laps")
     lap_sum = m.pop("lap_time_sum")
     episodes = m.pop("episodes")
@@ -348,6 +366,44 @@ def _row(config, it_metrics: dict, i: int, iteration: int, env_steps: int) -> di
 
 # ------------------------------------------------------------------------------------
 # The run
+
+
+def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
+    """One deterministic lap during training: telemetry, summary, best-lap policy.
+
+    Writes ``evals/step_<env steps>.npz`` and a line of ``evals/summary.jsonl``, and
+    exports the policy to ``best_policy.msgpack`` when the lap finished faster than
+    ``best["lap_time"]`` (updated). Every process drives the lap (the parameters are
+    global arrays); only process 0 writes.
+
+    Returns:
+      The evaluation columns of the metrics rows (:func:`no_evaluation`'s keys).
+    """
+    lap = trainer.evaluate(ts.params, ts.obs_stats)
+    s = lap["summary"]
+    steps = int(ts.env_steps)
+    record = {"env_steps": steps, "iteration": int(ts.iteration), **s}
+    if s["finished"] and s["lap_time"] < best["lap_time"]:
+        best["lap_time"] = s["lap_time"]
+        ckpt.export_policy(
+            run_dir / BEST_POLICY,
+            ts.params,
+            ts.obs_stats,
+            trainer.config.policy_dist,
+            record,
+        )
+    if jax.process_index() == 0:
+        np.savez_compressed(
+            run_dir / "evals" / f"step_{steps:012d}.npz", **lap["telemetry"]
+        )
+        with open(run_dir / "evals" / "summary.jsonl", "a") as f:
+            line = json.dumps(analysis.json_safe(record), allow_nan=False)
+            f.write(line + "\n")
+    out = no_evaluation()
+    out.update({k: s[k] for k in out if k in s})
+    out["lap_time_exploited"] = s["lap_time"]
+    out["eval_distance"] = s["distance"]
+    return out
 
 
 def train(
@@ -376,15 +432,16 @@ def train(
     if trainer is None or trainer.config != config:
         trainer = Trainer(config)
     ts = trainer.init(config.seed)
-    exploited = {"lap_time_exploited": float("nan"), "eval_distance": float("nan")}
+    exploited = no_evaluation()
     if resume:
-        ts, meta = load_checkpoint(run_dir, ts)
+        ts, meta = ckpt.load_checkpoint(run_dir, ts)
         if int(meta["iteration"]) != int(ts.iteration):
             raise TrainingError(
                 f"{run_dir}: checkpoint.json (iteration {meta['iteration']}) does not "
                 f"belong to checkpoint.npz (iteration {int(ts.iteration)})"
             )
-        exploited.update(meta.get("exploited", {}))
+        saved = meta.get("exploited", {})
+        exploited.update({k: math.nan if v is None else v for k, v in saved.items()})
         log = MetricsLog(
             run_dir, keep_rows=int(ts.iteration), keep_steps=int(ts.env_steps)
         )
@@ -400,16 +457,22 @@ def train(
             (run_dir / "config.json").write_text(config.to_json())
         log = MetricsLog(run_dir)
 
+    best = {"lap_time": best_lap(run_dir) if resume else math.inf}
+
     def checkpoint(state):
-        return save_checkpoint(
-            run_dir,
-            state,
-            {
-                "iteration": int(state.iteration),
-                "env_steps": int(state.env_steps),
-                "exploited": exploited,
-            },
+        meta = {
+            "iteration": int(state.iteration),
+            "env_steps": int(state.env_steps),
+            "exploited": analysis.json_safe(exploited),
+        }
+        ckpt.export_policy(
+            run_dir / LATEST_POLICY,
+            state.params,
+            state.obs_stats,
+            config.policy_dist,
+            meta,
         )
+        return ckpt.save_checkpoint(run_dir, state, meta)
 
     interrupted = {"flag": False}
 
@@ -449,29 +512,15 @@ def train(
                 config.eval_every
             )
             if eval_due:
-                # Every process evaluates (the parameters are global arrays); only
-                # process 0 writes.
-                lap = trainer.evaluate(ts.params)
-                s = lap["summary"]
-                exploited = {
-                    "lap_time_exploited": s["lap_time"],
-                    "eval_distance": s["distance"],
-                }
-            if eval_due and jax.process_index() == 0:
-                np.savez_compressed(
-                    run_dir / "evals" / f"step_{int(ts.env_steps):012d}.npz",
-                    **lap["telemetry"],
-                )
-                with open(run_dir / "evals" / "summary.jsonl", "a") as f:
-                    f.write(json.dumps({"env_steps": int(ts.env_steps), **s}) + "\n")
+                exploited = evaluation_step(trainer, ts, run_dir, best)
             first_iteration = int(ts.iteration) - n_iter
             for i in range(n_iter):
                 row = _row(
-                    config,
                     metrics,
                     i,
                     first_iteration + i + 1,
                     steps_before + (i + 1) * config.batch_size,
+                    trainer.env.action_names,
                 )
                 row.update(env_steps_per_s=rate, wall_time=time.time(), **exploited)
                 log.write(row)

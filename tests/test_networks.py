@@ -9,14 +9,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a4wd_jax.networks import ActorCritic, gaussian_entropy, gaussian_log_prob
+from a4wd_jax.distributions import gaussian_entropy, gaussian_log_prob
+from a4wd_jax.networks import ActorCritic
 
 
 def test_paper_network_shapes_and_initialisation():
     model = ActorCritic(action_size=5)
     params = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 28)))["params"]
-    mean, log_std, value = model.apply({"params": params}, jnp.ones((7, 28)))
-    assert mean.shape == (7, 5) and log_std.shape == (5,) and value.shape == (7,)
+    head, value = model.apply({"params": params}, jnp.ones((7, 28)))
+    assert head.shape == (7, 10) and value.shape == (7,)
+    # Gaussian head: the means, then the state-independent log-std (0) broadcast.
+    assert np.all(np.asarray(head[:, 5:]) == 0.0)
     # 300-600-600 trunk, 600 value layer: weights 28x300 + 300x600 + 600x600 + 600x5 +
     # 600x600 + 600x1, biases 300 + 600 + 600 + 5 + 600 + 1, log_std 5.
     weights = 28 * 300 + 300 * 600 + 600 * 600 + 600 * 5 + 600 * 600 + 600

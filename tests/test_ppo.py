@@ -141,12 +141,12 @@ def test_minibatch_step_reduces_the_loss_on_a_fixed_batch():
     )
     opt = ppo.make_optimizer(config)
     state = opt.init(params)
-    first, _ = ppo.loss_fn(params, model.apply, batch, config)
+    first, _ = ppo.loss_fn(params, model.apply, batch, config, key)
     step = jax.jit(
         lambda p, o: ppo.minibatch_step(p, o, batch, model.apply, opt, config)
     )
     for _ in range(20):
         params, state, metrics = step(params, state)
-    last, _ = ppo.loss_fn(params, model.apply, batch, config)
+    last, _ = ppo.loss_fn(params, model.apply, batch, config, key)
     assert float(last) < float(first)
     assert np.isfinite(float(metrics["grad_norm"]))

@@ -1,0 +1,72 @@
+"""Convert the first CPU runs' checkpoints (before the policy exports) to policy exports.
+
+``python experiments/convert_checkpoints.py experiments/results/cpu_active_s0 ...``
+
+Those runs (issue "the active car must learn torque vectoring", before it) were
+trained with unclipped Gaussian samples sent to the env and without observation
+statistics; their ``checkpoint.npz`` stores the training state's leaves by position,
+parameters first. This script
+
+* records what they were trained with in ``config.json``
+  (``policy_dist = "unclipped_gaussian"``, ``normalize_obs = false``; the deterministic
+  action, the clipped mean, is the same for both Gaussian kinds);
+* writes their parameters, with identity observation statistics (unused when
+  ``normalize_obs`` is off), as ``policy.msgpack`` (:mod:`a4wd_jax.checkpoint`), which
+  ``python -m a4wd_jax.evaluate RUN --checkpoint latest`` reads;
+* removes ``checkpoint.npz`` / ``checkpoint.json``: the training state of the old code
+  cannot be resumed by the new one.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from a4wd_jax import checkpoint as ckpt
+from a4wd_jax import normalization as obs_norm
+from a4wd_jax.config import TrainConfig
+from a4wd_jax.evaluate import _templates
+from a4wd_jax.train import LATEST_POLICY, Trainer
+
+
+def convert(run_dir: Path) -> Path:
+    cfg_path = run_dir / "config.json"
+    data = json.loads(cfg_path.read_text())
+    data.setdefault("policy_dist", "unclipped_gaussian")
+    data.setdefault("normalize_obs", False)
+    config = TrainConfig.from_json(json.dumps(data))
+    meta = json.loads((run_dir / "checkpoint.json").read_text())
+    trainer = Trainer(config)
+    params_t, _ = _templates(trainer)
+    leaves, treedef = jax.tree_util.tree_flatten(params_t)
+    with np.load(run_dir / "checkpoint.npz") as z:
+        stored = [z[f"leaf_{i:05d}"] for i in range(len(leaves))]
+    for value, ref in zip(stored, leaves, strict=True):
+        if value.shape != ref.shape or value.dtype != ref.dtype:
+            raise SystemExit(f"{run_dir}: parameter {value.shape} != {ref.shape}")
+    params = jax.tree_util.tree_unflatten(treedef, stored)
+    record = {
+        "env_steps": meta["env_steps"],
+        "iteration": meta["iteration"],
+        "converted_from": "checkpoint.npz (leaves by position)",
+    }
+    path = ckpt.export_policy(
+        run_dir / LATEST_POLICY,
+        params,
+        obs_norm.init(trainer.env.observation_size),
+        config.policy_dist,
+        record,
+    )
+    cfg_path.write_text(config.to_json())
+    (run_dir / "checkpoint.npz").unlink()
+    (run_dir / "checkpoint.json").unlink()
+    return path
+
+
+if __name__ == "__main__":
+    for arg in sys.argv[1:]:
+        print(convert(Path(arg)))
