@@ -19,7 +19,7 @@ copied into ``experiments/results/<stage>/<name>/``, the part that is committed:
 ``config.json``, ``metrics.csv``, ``evals/summary.jsonl`` and the policy exports
 (``best_policy.msgpack``, ``policy.msgpack``), never the whole training state.
 
-``--only SUBSTRING`` restricts a call to the runs whose name contains it (two calls
+``--only PREFIX`` restricts a call to the runs whose name starts with it (two calls
 with disjoint filters share the two cores); ``--minutes M`` stops (with a checkpoint)
 after M minutes of wall time; ``--list`` prints the runs and their progress;
 ``summarize`` prints the tables of ``experiments/RESULTS.md`` from the committed
@@ -323,7 +323,7 @@ def main(argv=None) -> int:
     p.add_argument("--dist", default="clipped_gaussian", help="campaign's policy_dist")
     p.add_argument("--norm", action="store_true", help="campaign: normalize_obs")
     p.add_argument("--cars", default="active,passive", help="campaign's cars")
-    p.add_argument("--only", default="", help="runs whose name contains this")
+    p.add_argument("--only", default="", help="runs whose name starts with this")
     p.add_argument("--minutes", type=float, default=math.inf, help="wall-time limit")
     p.add_argument("--list", action="store_true", help="list the runs and stop")
     args = p.parse_args(argv)
@@ -335,7 +335,7 @@ def main(argv=None) -> int:
     else:
         cars = [c for c in args.cars.split(",") if c]
         runs = campaign_runs(args.budget or 100_000_000, args.dist, args.norm, cars)
-    runs = [r for r in runs if args.only in r.name]
+    runs = [r for r in runs if r.name.startswith(args.only)]
     if args.list:
         for r in runs:
             done = steps_done(RUNS / r.stage / r.name)
