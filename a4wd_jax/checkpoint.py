@@ -162,6 +162,26 @@ def _match(stored, template, where: str):
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
 
+def _read_policy(path: Path) -> dict:
+    """The raw record of a policy export (CheckpointError if it is not one)."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"no policy file {path}")
+    try:
+        record = serialization.msgpack_restore(path.read_bytes())
+        record["meta"] = json.loads(record["meta"])
+        for key in ("format", "policy_dist", "params", "obs_stats"):
+            record[key]
+    except Exception as e:  # msgpack raises several unrelated types on bad bytes
+        raise CheckpointError(f"{path}: not a policy export ({e})") from None
+    return record
+
+
+def policy_meta(path: Path) -> dict:
+    """The JSON record stored in a policy export."""
+    return _read_policy(path)["meta"]
+
+
 def load_policy(path: Path, params_template, stats_template, policy_dist: str):
     """Read a policy export onto the templates' structure.
 
@@ -172,17 +192,9 @@ def load_policy(path: Path, params_template, stats_template, policy_dist: str):
       CheckpointError: missing, corrupt, another format or distribution, or a key or
         shape that does not match the templates (the first such key is named).
     """
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"no policy file {path}")
-    try:
-        record = serialization.msgpack_restore(path.read_bytes())
-        fmt = record["format"]
-        meta = json.loads(record["meta"])
-        kind = record["policy_dist"]
-        stored_params, stored_stats = record["params"], record["obs_stats"]
-    except Exception as e:  # msgpack raises several unrelated types on bad bytes
-        raise CheckpointError(f"{path}: not a policy export ({e})") from None
+    record = _read_policy(path)
+    fmt, meta, kind = record["format"], record["meta"], record["policy_dist"]
+    stored_params, stored_stats = record["params"], record["obs_stats"]
     if fmt != POLICY_FORMAT:
         raise CheckpointError(f"{path}: format {fmt}, this code reads {POLICY_FORMAT}")
     if kind != policy_dist:

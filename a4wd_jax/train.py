@@ -231,13 +231,7 @@ def best_lap(run_dir: Path) -> float:
     path = run_dir / BEST_POLICY
     if not path.exists():
         return math.inf
-    from flax import serialization
-
-    try:
-        record = serialization.msgpack_restore(path.read_bytes())
-        lap = json.loads(record["meta"])["lap_time"]
-    except Exception as e:
-        raise ckpt.CheckpointError(f"{path}: not a policy export ({e})") from None
+    lap = ckpt.policy_meta(path).get("lap_time")
     return math.inf if lap is None else float(lap)
 
 

@@ -1,4 +1,4 @@
-"""Convert the first CPU runs' checkpoints (before the policy exports) to policy exports.
+"""Convert the first CPU runs' whole-state checkpoints to policy exports.
 
 ``python experiments/convert_checkpoints.py experiments/results/cpu_active_s0 ...``
 

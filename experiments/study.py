@@ -301,15 +301,34 @@ def summarize_select() -> str:
         "median max det. distance [m] | rank |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
+    # Ranked only once every option has its four complete runs (RESULTS.md §1).
+    done = len(options) == 2 * len(DISTS) and all(
+        len(rs) == 4 and all(r["env_steps"] >= r["budget"] for r in rs)
+        for rs in options.values()
+    )
     ranked = sorted(options.items(), key=lambda kv: score(kv[1]))
     for rank, (opt, rs) in enumerate(ranked, start=1):
         sc = score(rs)
         complete = sum(r["env_steps"] >= r["budget"] for r in rs)
         lines.append(
             f"| {opt} | {len(rs)} | {complete} | {_fmt(sc[0])} | {-sc[1]} | "
-            f"{_fmt(-sc[2], '.0f')} | {rank} |"
+            f"{_fmt(-sc[2], '.0f')} | {rank if done else 'partial'} |"
         )
     return "\n".join(lines)
+
+
+BEGIN, END = "<!-- select:begin -->", "<!-- select:end -->"
+
+
+def write_results(table: str) -> None:
+    """Replace the selection tables of RESULTS.md (between its two markers)."""
+    path = REPO / "experiments" / "RESULTS.md"
+    text = path.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{path}: the markers {BEGIN} / {END} are missing")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}")
 
 
 # ------------------------------------------------------------------------------------
@@ -326,9 +345,15 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="", help="runs whose name starts with this")
     p.add_argument("--minutes", type=float, default=math.inf, help="wall-time limit")
     p.add_argument("--list", action="store_true", help="list the runs and stop")
+    p.add_argument(
+        "--write", action="store_true", help="summarize: update experiments/RESULTS.md"
+    )
     args = p.parse_args(argv)
     if args.stage == "summarize":
-        print(summarize_select())
+        table = summarize_select()
+        print(table)
+        if args.write:
+            write_results(table)
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)

@@ -199,3 +199,46 @@ def test_phase_gain_and_json_safe():
         "x": None,
         "y": [0, 1],
     }
+
+
+def test_wheel_usage_by_hand():
+    g = G
+    # Six steps: two hard-braking ones (all four wheels brake in the first; the
+    # fronts drive while the rears brake in the second), a light one, then a left
+    # turn (a_y > 0) with the right wheels pushing harder and a right turn.
+    ax = np.array([-1.5, -1.2, -0.5, 0.0, 0.0, 0.2]) * g
+    ay = np.array([0.0, 0.0, 0.0, 0.5, 1.0, -1.0]) * g
+    brake = np.zeros((6, 4))
+    drive = np.zeros((6, 4))
+    brake[0] = 100.0
+    brake[1, 2:] = 100.0
+    drive[1, :2] = 50.0
+    fx = np.zeros((6, 4))
+    fx[3] = (100.0, 300.0, 0.0, 0.0)  # M_z = -0.84 * 100 + 0.84 * 300 = 168 N m
+    fx[4] = (0.0, 0.0, 100.0, 600.0)  # M_z = -0.80 * 100 + 0.80 * 600 = 400 N m
+    fx[5] = (500.0, 0.0, 0.0, 0.0)  # M_z = -0.84 * 500 = -420 N m
+    tel = {"ax": ax, "ay": ay, "brake_torque": brake, "drive_torque": drive, "fx": fx}
+    labels = {"phase": np.array([0, 1, 0, 2, 2, 3])}
+    mz = an.yaw_moment(tel)
+    np.testing.assert_allclose(mz["total"], [0, 0, 0, 168, 400, -420])
+    np.testing.assert_allclose(mz["rear"], [0, 0, 0, 0, 400, 0])
+    u = an.wheel_usage(tel, labels)
+    assert u["hard_braking_steps"] == 2
+    assert u["four_wheel_braking"] == pytest.approx(0.5)
+    # Braking-zone decelerations (0.5, 1.2, 1.5) g: the 95th percentile by linear
+    # interpolation is 1.2 + 0.9 * 0.3 = 1.47 g.
+    assert u["decel_p95"] == pytest.approx(1.47)
+    assert u["drive_and_brake"] == pytest.approx(1 / 6)
+    # Correlation of M_z with a_y over the six corner samples, by the formula.
+    m, a = np.array([0, 0, 0, 168, 400, -420.0]), np.array([0, 0, 0, 0.5, 1, -1.0])
+    dm, da = m - m.mean(), a - a.mean()
+    r = (dm * da).sum() / np.sqrt((dm**2).sum() * (da**2).sum())
+    assert u["yaw_moment"]["corr_total"] == pytest.approx(r)
+    assert r > 0.9  # the moment follows the turn
+    mid = u["yaw_moment"]["phases"]["mid_corner"]
+    assert mid["n"] == 2 and mid["moment_mean"] == pytest.approx(284.0)
+    assert mid["ay_mean"] == pytest.approx(0.75)
+    assert np.isnan(mid["corr"])  # two samples: no correlation reported
+    row = an.wheel_usage_row(u)
+    assert tuple(row) == an.WHEEL_USAGE_KEYS
+    assert row["yaw_moment_mid_corner"] == pytest.approx(284.0)

@@ -150,3 +150,15 @@ def test_minibatch_step_reduces_the_loss_on_a_fixed_batch():
     last, _ = ppo.loss_fn(params, model.apply, batch, config, key)
     assert float(last) < float(first)
     assert np.isfinite(float(metrics["grad_norm"]))
+
+
+def test_every_preset_sends_sb3s_clipped_action_by_default():
+    for name, p in cfg.PRESETS.items():
+        assert p.policy_dist == "clipped_gaussian" and not p.normalize_obs, name
+    with pytest.raises(ValueError, match="policy_dist must be one of"):
+        cfg.preset("cpu", policy_dist="gamma").validate()
+    with pytest.raises(ValueError, match="normalize_obs must be true or false"):
+        cfg.preset("cpu", normalize_obs="yes").validate()
+    for kind in ("tanh_gaussian", "beta", "unclipped_gaussian"):
+        c = cfg.preset("cpu", policy_dist=kind, normalize_obs=True).validate()
+        assert cfg.TrainConfig.from_json(c.to_json()) == c

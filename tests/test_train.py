@@ -61,8 +61,15 @@ def test_tiny_run_learns_to_drive(oval, tmp_path):
     assert list((tmp_path / "tb").iterdir())
 
 
-def test_resume_continues_bit_for_bit(oval, tmp_path):
-    config = tiny(oval, total_steps=128 * 6, checkpoint_every=2, eval_every=128 * 3)
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"policy_dist": "beta", "normalize_obs": True}],
+    ids=["sb3", "beta_obs_norm"],
+)
+def test_resume_continues_bit_for_bit(oval, tmp_path, options):
+    config = tiny(
+        oval, total_steps=128 * 6, checkpoint_every=2, eval_every=128 * 3, **options
+    )
     trainer = train.Trainer(config)
     whole, split = tmp_path / "whole", tmp_path / "split"
     a = train.train(config, whole, progress=False, trainer=trainer)
@@ -113,10 +120,14 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(oval, tmp_path):
 _DEVICE_SCRIPT = """
 import sys, numpy as np, jax
 from a4wd_jax import config as cfg, train
-c = cfg.preset("tiny", track=sys.argv[1], finish_distance=300.0, time_limit=20.0)
+c = cfg.preset(
+    "tiny", track=sys.argv[1], finish_distance=300.0, time_limit=20.0,
+    normalize_obs=True,
+)
 t = train.Trainer(c)
 ts, _ = t.run(t.init(0))
-leaves = jax.tree_util.tree_leaves(jax.device_get(ts.params))
+# The observation statistics are reduced over the devices: equal to one device's.
+leaves = jax.tree_util.tree_leaves(jax.device_get((ts.params, ts.obs_stats)))
 np.savez(sys.argv[2], *leaves)
 print(len(jax.devices()))
 """

@@ -1,0 +1,124 @@
+"""Policy exports: names, shapes, kinds, corrupt files; and the best-lap policy."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from a4wd_jax import checkpoint as ckpt
+from a4wd_jax import config as cfg
+from a4wd_jax import evaluate, train
+from a4wd_jax import normalization as norm
+from a4wd_jax.networks import ActorCritic
+
+
+def _policy(dist="beta", trunk=(8,)):
+    model = ActorCritic(action_size=2, trunk=trunk, value_layers=(4,), policy_dist=dist)
+    params = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
+    stats = norm.update(norm.init(3), jnp.arange(12.0).reshape(4, 3))
+    return params, stats
+
+
+def test_export_round_trips_names_values_and_statistics(tmp_path):
+    params, stats = _policy()
+    path = ckpt.export_policy(
+        tmp_path / "p.msgpack", params, stats, "beta", {"lap_time": math.nan, "n": 3}
+    )
+    assert [p.name for p in tmp_path.iterdir()] == ["p.msgpack"]  # no temporary left
+    template = jax.tree_util.tree_map(jnp.zeros_like, params)
+    p2, s2, meta = ckpt.load_policy(path, template, norm.init(3), "beta")
+    for a, b in zip(
+        jax.tree_util.tree_leaves((params, stats)),
+        jax.tree_util.tree_leaves((p2, s2)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert meta == {"lap_time": None, "n": 3}  # NaN is stored as null
+
+
+def test_mismatches_are_one_line_errors_naming_the_key(tmp_path):
+    params, stats = _policy()
+    path = ckpt.export_policy(tmp_path / "p.msgpack", params, stats, "beta", {})
+    wider, _ = _policy(trunk=(16,))
+    # Keys are compared in name order: policy_head's kernel is the first to differ.
+    with pytest.raises(ckpt.CheckpointError, match="'params/policy_head/kernel' has"):
+        ckpt.load_policy(path, wider, norm.init(3), "beta")
+    deeper, _ = _policy(trunk=(8, 8))
+    with pytest.raises(ckpt.CheckpointError, match="missing 'params/trunk_1/bias'"):
+        ckpt.load_policy(path, deeper, norm.init(3), "beta")
+    with pytest.raises(ckpt.CheckpointError, match="a 'beta' policy, the config"):
+        ckpt.load_policy(path, params, norm.init(3), "tanh_gaussian")
+    gauss, _ = _policy(dist="tanh_gaussian")
+    gpath = ckpt.export_policy(tmp_path / "g.msgpack", gauss, stats, "beta", {})
+    with pytest.raises(ckpt.CheckpointError, match="unexpected 'params/log_std'"):
+        ckpt.load_policy(gpath, params, norm.init(3), "beta")
+    bad = tmp_path / "bad.msgpack"
+    bad.write_bytes(b"\x00garbage")
+    with pytest.raises(ckpt.CheckpointError, match="not a policy export"):
+        ckpt.load_policy(bad, params, norm.init(3), "beta")
+    with pytest.raises(ckpt.CheckpointError, match="no policy file"):
+        ckpt.load_policy(tmp_path / "none.msgpack", params, norm.init(3), "beta")
+
+
+def test_best_lap_policy_follows_the_fastest_finished_lap(tmp_path, monkeypatch):
+    config = cfg.preset("tiny")
+    trainer = train.Trainer(config)
+    (tmp_path / "evals").mkdir()
+    model_params = trainer.model.init(
+        jax.random.PRNGKey(0), jnp.zeros((1, trainer.env.observation_size))
+    )
+    laps = iter([(True, 95.0), (False, math.nan), (True, 97.0), (True, 93.5)])
+
+    def fake_evaluate(params, obs_stats, seed=0):
+        finished, lap = next(laps)
+        telemetry = {"time": np.zeros(2)}
+        return {
+            "telemetry": telemetry,
+            "summary": {"finished": finished, "lap_time": lap, "distance": 3900.0},
+        }
+
+    monkeypatch.setattr(trainer, "evaluate", fake_evaluate)
+    best = {"lap_time": math.inf}
+    seen = []
+    for i in range(4):
+        scale = float(i + 1)
+        ts = SimpleNamespace(
+            params=jax.tree_util.tree_map(lambda p, s=scale: p * s, model_params),
+            obs_stats=norm.init(trainer.env.observation_size),
+            env_steps=jnp.asarray(1000 * (i + 1)),
+            iteration=jnp.asarray(i + 1),
+        )
+        row = train.evaluation_step(trainer, ts, tmp_path, best)
+        seen.append(train.best_lap(tmp_path))
+        assert set(row) == set(train.no_evaluation())
+    assert seen == [95.0, 95.0, 95.0, 93.5]
+    meta = ckpt.policy_meta(tmp_path / train.BEST_POLICY)
+    assert meta["env_steps"] == 4000 and meta["lap_time"] == 93.5
+    lines = (tmp_path / "evals" / "summary.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and json.loads(lines[1])["lap_time"] is None
+    # evaluate's default reads that policy (the 4th parameters: 4 x the initial).
+    path, label = evaluate.resolve_checkpoint(tmp_path, "best")
+    assert (path.name, label) == (train.BEST_POLICY, "best")
+    _, stats_t = evaluate._templates(trainer)
+    params_t, _ = evaluate._templates(trainer)
+    p, _, _ = ckpt.load_policy(path, params_t, stats_t, config.policy_dist)
+    np.testing.assert_allclose(
+        p["params"]["trunk_0"]["kernel"],
+        4.0 * np.asarray(model_params["params"]["trunk_0"]["kernel"]),
+    )
+
+
+def test_best_falls_back_to_latest_and_says_so(tmp_path):
+    (tmp_path / train.LATEST_POLICY).write_bytes(b"")
+    path, label = evaluate.resolve_checkpoint(tmp_path, "best")
+    assert path == Path(tmp_path) / train.LATEST_POLICY
+    assert label.startswith("latest (no finished evaluation lap")
+    with pytest.raises(FileNotFoundError, match="--checkpoint takes 'best'"):
+        evaluate.resolve_checkpoint(tmp_path / "elsewhere", "latest")
