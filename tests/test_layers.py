@@ -17,6 +17,9 @@ HIGHER = {
     "wrappers",
     "gym",
     "networks",
+    "distributions",
+    "normalization",
+    "checkpoint",
     "ppo",
     "train",
     "evaluate",
@@ -49,6 +52,13 @@ def test_low_layers_import_nothing_above_them(module):
         parts = name.split(".")
         if top == "a4wd_jax" and len(parts) > 1:
             assert parts[1] not in HIGHER, f"{module} imports {name}"
+
+
+def test_analysis_is_a_numpy_only_telemetry_library():
+    # The trainer (learning layer) uses it for its evaluation laps: that is only
+    # downward if analysis itself stands on numpy alone.
+    tops = {name.split(".")[0] for name in _imports(PACKAGE / "analysis.py")}
+    assert tops <= {"__future__", "dataclasses", "numpy"}, tops
 
 
 def test_importing_physics_loads_no_learning_library():
