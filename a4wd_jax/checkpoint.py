@@ -106,13 +106,14 @@ def load_checkpoint(run_dir: Path, template) -> tuple:
 # Policy exports.
 
 
-def export_policy(path: Path, params, obs_stats, policy_dist: str, meta: dict) -> Path:
+def export_policy(path: Path, params, obs_stats, config, meta: dict) -> Path:
     """Write a policy export (see the module docstring) atomically; returns ``path``.
 
     Args:
       params: the network's variables (``{"params": {...}}``).
       obs_stats: :class:`a4wd_jax.normalization.RunningStats`.
-      policy_dist: the distribution kind the network's head belongs to.
+      config: the run's config (its ``policy_dist``, ``normalize_obs`` and ``car``
+        are stored with the parameters).
       meta: JSON-serialisable record (NaN becomes null).
     """
     from a4wd_jax.analysis import json_safe
@@ -123,7 +124,9 @@ def export_policy(path: Path, params, obs_stats, policy_dist: str, meta: dict) -
     )
     record = {
         "format": POLICY_FORMAT,
-        "policy_dist": policy_dist,
+        "policy_dist": config.policy_dist,
+        "normalize_obs": bool(config.normalize_obs),
+        "car": config.car,
         "meta": json.dumps(json_safe(meta), allow_nan=False),
         "params": serialization.to_state_dict(params_np),
         "obs_stats": {
@@ -151,12 +154,14 @@ def _match(stored, template, where: str):
         if name not in want:
             raise CheckpointError(f"{where}: unexpected {name!r}")
         a, b = np.asarray(have[name]), want[name]
+        if a.dtype != b.dtype:
+            raise CheckpointError(f"{where}: {name!r} is {a.dtype}, expected {b.dtype}")
         if a.shape != tuple(b.shape):
             raise CheckpointError(
                 f"{where}: {name!r} has shape {list(a.shape)}, expected {list(b.shape)}"
             )
     leaves = [
-        np.asarray(have[_key(p)], dtype=x.dtype)
+        np.asarray(have[_key(p)])
         for p, x in jax.tree_util.tree_flatten_with_path(template)[0]
     ]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
@@ -170,7 +175,7 @@ def _read_policy(path: Path) -> dict:
     try:
         record = serialization.msgpack_restore(path.read_bytes())
         record["meta"] = json.loads(record["meta"])
-        for key in ("format", "policy_dist", "params", "obs_stats"):
+        for key in ("format", "policy_dist", "normalize_obs", "params", "obs_stats"):
             record[key]
     except Exception as e:  # msgpack raises several unrelated types on bad bytes
         raise CheckpointError(f"{path}: not a policy export ({e})") from None
@@ -182,25 +187,32 @@ def policy_meta(path: Path) -> dict:
     return _read_policy(path)["meta"]
 
 
-def load_policy(path: Path, params_template, stats_template, policy_dist: str):
-    """Read a policy export onto the templates' structure.
+def load_policy(path: Path, params_template, stats_template, config):
+    """Read a policy export onto the templates' structure, for ``config``'s run.
 
     Returns:
       (params, obs_stats, meta dict).
 
     Raises:
-      CheckpointError: missing, corrupt, another format or distribution, or a key or
-        shape that does not match the templates (the first such key is named).
+      CheckpointError: missing, corrupt, another format, distribution, observation
+        normalisation or car than ``config``'s, or a key or shape that does not match
+        the templates (the first such key is named).
     """
     record = _read_policy(path)
     fmt, meta, kind = record["format"], record["meta"], record["policy_dist"]
     stored_params, stored_stats = record["params"], record["obs_stats"]
     if fmt != POLICY_FORMAT:
         raise CheckpointError(f"{path}: format {fmt}, this code reads {POLICY_FORMAT}")
-    if kind != policy_dist:
-        raise CheckpointError(
-            f"{path}: a {kind!r} policy, the configuration says {policy_dist!r}"
-        )
+    for field, stored in (
+        ("policy_dist", kind),
+        ("normalize_obs", record["normalize_obs"]),
+        ("car", record.get("car", config.car)),
+    ):
+        if stored != getattr(config, field):
+            raise CheckpointError(
+                f"{path}: a policy with {field}={stored!r}, the configuration says "
+                f"{getattr(config, field)!r}"
+            )
     params = _match(stored_params, params_template, str(path))
     stats_dict = {
         "mean": stats_template.mean,

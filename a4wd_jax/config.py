@@ -32,7 +32,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
-from a4wd_jax.distributions import KINDS
+from a4wd_jax.distributions import check_kind
 
 PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
 
@@ -153,10 +153,7 @@ class TrainConfig:
                 f"total_steps {self.total_steps} is too large: the step counter is "
                 "int32 (at most about 2.1e9 env steps per run)"
             )
-        if self.policy_dist not in KINDS:
-            raise ValueError(
-                f"policy_dist must be one of {KINDS}, got {self.policy_dist!r}"
-            )
+        check_kind(self.policy_dist)
         for name in ("normalize_obs", "normalize_advantage"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
@@ -193,6 +190,12 @@ class TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         if set(data) - known:
             raise ValueError(f"unknown config field(s): {sorted(set(data) - known)}")
+        if "policy_dist" not in data:
+            raise ValueError(
+                "the config has no policy_dist: it was written before SB3's action "
+                "path (its run sent unclipped samples); convert the run with "
+                "experiments/convert_checkpoints.py"
+            )
         for name in ("trunk", "value_layers"):
             if name in data:
                 data[name] = tuple(data[name])

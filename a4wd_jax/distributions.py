@@ -19,7 +19,8 @@ Kinds (``TrainConfig.policy_dist``):
 ``unclipped_gaussian`` (ablation only)
     The same Gaussian, but the env receives the unclipped sample (this project's
     first trainer did so; Eq. 2 taken literally then rewards |a| = 3, pulling the
-    means into saturation).
+    means into saturation). Deterministic action: the mean itself (the env clips it
+    for the car and charges Eq. 2 on it, as that trainer's evaluation laps did).
 ``tanh_gaussian`` (brax's PPO convention)
     ``a = tanh(u)``, ``u ~ N(mean, sigma)``. The pre-squash ``u`` is stored
     (``atanh(+-1)`` is infinite). ``log p(a) = log N(u) - sum log(1 - tanh(u)^2)``

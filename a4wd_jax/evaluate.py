@@ -115,9 +115,7 @@ def restore(run_dir: Path, checkpoint: str = "best"):
         params, stats, meta = _from_state_checkpoint(trainer, path.parent)
     else:
         params_t, stats_t = _templates(trainer)
-        params, stats, meta = ckpt.load_policy(
-            path, params_t, stats_t, config.policy_dist
-        )
+        params, stats, meta = ckpt.load_policy(path, params_t, stats_t, config)
     return trainer, params, stats, meta, label
 
 

@@ -35,15 +35,24 @@ class RunningStats:
 
     mean: jax.Array
     var: jax.Array
-    count: jax.Array  # [] float32, samples merged (starts at INIT_COUNT)
+    count: jax.Array  # [] int32, observations merged (the prior's 1e-4 not included)
 
 
 def init(size: int) -> RunningStats:
     return RunningStats(
         mean=jnp.zeros((size,), jnp.float32),
         var=jnp.ones((size,), jnp.float32),
-        count=jnp.asarray(INIT_COUNT, jnp.float32),
+        count=jnp.asarray(0, jnp.int32),
     )
+
+
+def weight(stats: RunningStats) -> jax.Array:
+    """[] float32 weight of the statistics: the count plus SB3's prior of 1e-4.
+
+    The count itself is an integer: a float32 count stops growing once its spacing
+    exceeds the batch (24 samples per step at 2^29 in the paper preset).
+    """
+    return stats.count.astype(jnp.float32) + INIT_COUNT
 
 
 def update(stats: RunningStats, batch: jax.Array) -> RunningStats:
@@ -53,14 +62,11 @@ def update(stats: RunningStats, batch: jax.Array) -> RunningStats:
     b_var = jnp.var(batch, axis=0)
     b_count = jnp.asarray(batch.shape[0], jnp.float32)
     delta = b_mean - stats.mean
-    total = stats.count + b_count
+    w = weight(stats)
+    total = w + b_count
     mean = stats.mean + delta * (b_count / total)
-    m2 = (
-        stats.var * stats.count
-        + b_var * b_count
-        + delta * delta * (stats.count * b_count / total)
-    )
-    return RunningStats(mean=mean, var=m2 / total, count=total)
+    m2 = stats.var * w + b_var * b_count + delta * delta * (w * b_count / total)
+    return RunningStats(mean=mean, var=m2 / total, count=stats.count + batch.shape[0])
 
 
 def normalize(stats: RunningStats, obs: jax.Array) -> jax.Array:

@@ -205,11 +205,11 @@ def loss_fn(params, apply_fn, batch: Batch, config, key) -> tuple[jax.Array, dic
     return loss, metrics
 
 
-def minibatch_step(
-    params, opt_state, batch: Batch, apply_fn, optimizer, config, key=None
-):
-    """One gradient step on a minibatch. Returns (params, opt_state, metrics)."""
-    key = jax.random.PRNGKey(0) if key is None else key
+def minibatch_step(params, opt_state, batch: Batch, apply_fn, optimizer, config, key):
+    """One gradient step on a minibatch. Returns (params, opt_state, metrics).
+
+    ``key`` draws the tanh-squashed entropy estimate's sample (see :func:`loss_fn`).
+    """
     grads, metrics = jax.grad(loss_fn, has_aux=True)(
         params, apply_fn, batch, config, key
     )

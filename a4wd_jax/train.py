@@ -218,6 +218,35 @@ class Trainer:
 
 BEST_POLICY = "best_policy.msgpack"  # the fastest deterministic lap's policy
 LATEST_POLICY = "policy.msgpack"  # the policy of the latest checkpoint
+BEST_AT_CHECKPOINT = "best_policy.checkpoint.msgpack"  # the best as of that checkpoint
+
+
+def keep_best_with_checkpoint(run_dir: Path) -> None:
+    """Copy the best-lap policy as it stands at a checkpoint (atomically)."""
+    best = run_dir / BEST_POLICY
+    if best.exists() and jax.process_index() == 0:
+        tmp = run_dir / (BEST_AT_CHECKPOINT + ".tmp")
+        tmp.write_bytes(best.read_bytes())
+        os.replace(tmp, run_dir / BEST_AT_CHECKPOINT)
+
+
+def best_for_resume(run_dir: Path, env_steps: int) -> float:
+    """Make the best-lap policy belong to the resumed run's past; return its lap [s].
+
+    An evaluation after the last checkpoint may have written a best-lap policy that the
+    resumed run will recompute (bit for bit on the same machine and software, but not
+    necessarily elsewhere): such a file is replaced by the best as of the checkpoint,
+    or removed if there was none then.
+    """
+    best = run_dir / BEST_POLICY
+    if best.exists() and ckpt.policy_meta(best)["env_steps"] > env_steps:
+        kept = run_dir / BEST_AT_CHECKPOINT
+        if kept.exists() and ckpt.policy_meta(kept)["env_steps"] <= env_steps:
+            os.replace(kept, best)
+            keep_best_with_checkpoint(run_dir)
+        else:
+            best.unlink()
+    return best_lap(run_dir)
 
 
 def no_evaluation() -> dict:
@@ -380,11 +409,7 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
     if s["finished"] and s["lap_time"] < best["lap_time"]:
         best["lap_time"] = s["lap_time"]
         ckpt.export_policy(
-            run_dir / BEST_POLICY,
-            ts.params,
-            ts.obs_stats,
-            trainer.config.policy_dist,
-            record,
+            run_dir / BEST_POLICY, ts.params, ts.obs_stats, trainer.config, record
         )
     if jax.process_index() == 0:
         np.savez_compressed(
@@ -446,12 +471,22 @@ def train(
                 f"{run_dir} already holds a run: continue it with --resume {run_dir} "
                 "or choose another --out"
             )
+        leftovers = sorted(
+            p.name for p in run_dir.iterdir() if p.name != "evals" or any(p.iterdir())
+        )
+        if leftovers:
+            raise TrainingError(
+                f"{run_dir} is not empty ({', '.join(leftovers)}) but holds no "
+                "checkpoint: choose another --out or remove it"
+            )
         last_good = None
         if jax.process_index() == 0:
             (run_dir / "config.json").write_text(config.to_json())
         log = MetricsLog(run_dir)
 
-    best = {"lap_time": best_lap(run_dir) if resume else math.inf}
+    best = {
+        "lap_time": best_for_resume(run_dir, int(ts.env_steps)) if resume else math.inf
+    }
 
     def checkpoint(state):
         meta = {
@@ -459,14 +494,12 @@ def train(
             "env_steps": int(state.env_steps),
             "exploited": analysis.json_safe(exploited),
         }
+        path = ckpt.save_checkpoint(run_dir, state, meta)
         ckpt.export_policy(
-            run_dir / LATEST_POLICY,
-            state.params,
-            state.obs_stats,
-            config.policy_dist,
-            meta,
+            run_dir / LATEST_POLICY, state.params, state.obs_stats, config, meta
         )
-        return ckpt.save_checkpoint(run_dir, state, meta)
+        keep_best_with_checkpoint(run_dir)
+        return path
 
     interrupted = {"flag": False}
 
@@ -494,7 +527,7 @@ def train(
             ts, metrics = trainer.run(ts)
             jax.block_until_ready(ts)
             dt = time.perf_counter() - t0
-            if not (_finite(metrics["loss"]) and _finite(ts.params)):
+            if not (_finite(metrics["loss"]) and _finite((ts.params, ts.obs_stats))):
                 where = f"iteration {int(ts.iteration)} (env step {int(ts.env_steps)})"
                 raise TrainingError(
                     f"non-finite loss or parameters at {where}; the last good "

@@ -8,8 +8,8 @@ statistics; their ``checkpoint.npz`` stores the training state's leaves by posit
 parameters first. This script
 
 * records what they were trained with in ``config.json``
-  (``policy_dist = "unclipped_gaussian"``, ``normalize_obs = false``; the deterministic
-  action, the clipped mean, is the same for both Gaussian kinds);
+  (``policy_dist = "unclipped_gaussian"``, ``normalize_obs = false``: evaluation laps
+  drive the Gaussian's mean as those runs' own evaluation laps did);
 * writes their parameters, with identity observation statistics (unused when
   ``normalize_obs`` is off), as ``policy.msgpack`` (:mod:`a4wd_jax.checkpoint`), which
   ``python -m a4wd_jax.evaluate RUN --checkpoint latest`` reads;
@@ -58,7 +58,7 @@ def convert(run_dir: Path) -> Path:
         run_dir / LATEST_POLICY,
         params,
         obs_norm.init(trainer.env.observation_size),
-        config.policy_dist,
+        config,
         record,
     )
     cfg_path.write_text(config.to_json())

@@ -128,6 +128,9 @@ def train_run(run: Run, deadline: float) -> bool:
     run_dir = RUNS / run.stage / run.name
     config = cfg.preset("cpu", **run.overrides).validate()
     resume = (run_dir / "checkpoint.npz").exists()
+    if run_dir.exists() and not resume:
+        # Stopped before its first checkpoint: nothing to continue, start afresh.
+        shutil.rmtree(run_dir)
     if resume:
         saved = cfg.TrainConfig.from_json((run_dir / "config.json").read_text())
         if saved != config:
@@ -260,7 +263,7 @@ def score(runs: list[dict]) -> tuple:
        better).
     """
     laps = [r["best_lap"] if math.isfinite(r["best_lap"]) else math.inf for r in runs]
-    dist = [r["max_distance"] for r in runs]
+    dist = [d if math.isfinite(d := r["max_distance"]) else -math.inf for r in runs]
     return (
         statistics.median(laps),
         -sum(math.isfinite(x) for x in laps),
@@ -373,11 +376,14 @@ def main(argv=None) -> int:
             return 0
         print(f"== {r.stage}/{r.name}", flush=True)
         complete = train_run(r, deadline)
+        interrupted = not complete and time.time() < deadline
         print(
             f"   {steps_done(RUNS / r.stage / r.name) / 1e6:.1f} M env steps, "
             f"{'complete' if complete else 'to be continued'}",
             flush=True,
         )
+        if interrupted:  # Ctrl-C (the trainer saved a checkpoint): stop here
+            return 0
     return 0
 
 

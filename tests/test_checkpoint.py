@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -18,6 +19,8 @@ from a4wd_jax import evaluate, train
 from a4wd_jax import normalization as norm
 from a4wd_jax.networks import ActorCritic
 
+BETA = cfg.preset("tiny", policy_dist="beta")
+
 
 def _policy(dist="beta", trunk=(8,)):
     model = ActorCritic(action_size=2, trunk=trunk, value_layers=(4,), policy_dist=dist)
@@ -29,11 +32,11 @@ def _policy(dist="beta", trunk=(8,)):
 def test_export_round_trips_names_values_and_statistics(tmp_path):
     params, stats = _policy()
     path = ckpt.export_policy(
-        tmp_path / "p.msgpack", params, stats, "beta", {"lap_time": math.nan, "n": 3}
+        tmp_path / "p.msgpack", params, stats, BETA, {"lap_time": math.nan, "n": 3}
     )
     assert [p.name for p in tmp_path.iterdir()] == ["p.msgpack"]  # no temporary left
     template = jax.tree_util.tree_map(jnp.zeros_like, params)
-    p2, s2, meta = ckpt.load_policy(path, template, norm.init(3), "beta")
+    p2, s2, meta = ckpt.load_policy(path, template, norm.init(3), BETA)
     for a, b in zip(
         jax.tree_util.tree_leaves((params, stats)),
         jax.tree_util.tree_leaves((p2, s2)),
@@ -45,26 +48,39 @@ def test_export_round_trips_names_values_and_statistics(tmp_path):
 
 def test_mismatches_are_one_line_errors_naming_the_key(tmp_path):
     params, stats = _policy()
-    path = ckpt.export_policy(tmp_path / "p.msgpack", params, stats, "beta", {})
+    path = ckpt.export_policy(tmp_path / "p.msgpack", params, stats, BETA, {})
     wider, _ = _policy(trunk=(16,))
     # Keys are compared in name order: policy_head's kernel is the first to differ.
     with pytest.raises(ckpt.CheckpointError, match="'params/policy_head/kernel' has"):
-        ckpt.load_policy(path, wider, norm.init(3), "beta")
+        ckpt.load_policy(path, wider, norm.init(3), BETA)
     deeper, _ = _policy(trunk=(8, 8))
     with pytest.raises(ckpt.CheckpointError, match="missing 'params/trunk_1/bias'"):
-        ckpt.load_policy(path, deeper, norm.init(3), "beta")
-    with pytest.raises(ckpt.CheckpointError, match="a 'beta' policy, the config"):
-        ckpt.load_policy(path, params, norm.init(3), "tanh_gaussian")
+        ckpt.load_policy(path, deeper, norm.init(3), BETA)
+    for field, value in (
+        ("policy_dist", "tanh_gaussian"),
+        ("normalize_obs", True),
+        ("car", "passive"),
+    ):
+        other = dataclasses.replace(BETA, **{field: value})
+        with pytest.raises(ckpt.CheckpointError, match=f"a policy with {field}="):
+            ckpt.load_policy(path, params, norm.init(3), other)
+    with pytest.raises(ckpt.CheckpointError, match="'params/trunk_0/bias' is float16"):
+        half = jax.tree_util.tree_map(lambda x: x, params)
+        half["params"]["trunk_0"]["bias"] = half["params"]["trunk_0"]["bias"].astype(
+            jnp.float16
+        )
+        hpath = ckpt.export_policy(tmp_path / "h.msgpack", half, stats, BETA, {})
+        ckpt.load_policy(hpath, params, norm.init(3), BETA)
     gauss, _ = _policy(dist="tanh_gaussian")
-    gpath = ckpt.export_policy(tmp_path / "g.msgpack", gauss, stats, "beta", {})
+    gpath = ckpt.export_policy(tmp_path / "g.msgpack", gauss, stats, BETA, {})
     with pytest.raises(ckpt.CheckpointError, match="unexpected 'params/log_std'"):
-        ckpt.load_policy(gpath, params, norm.init(3), "beta")
+        ckpt.load_policy(gpath, params, norm.init(3), BETA)
     bad = tmp_path / "bad.msgpack"
     bad.write_bytes(b"\x00garbage")
     with pytest.raises(ckpt.CheckpointError, match="not a policy export"):
-        ckpt.load_policy(bad, params, norm.init(3), "beta")
+        ckpt.load_policy(bad, params, norm.init(3), BETA)
     with pytest.raises(ckpt.CheckpointError, match="no policy file"):
-        ckpt.load_policy(tmp_path / "none.msgpack", params, norm.init(3), "beta")
+        ckpt.load_policy(tmp_path / "none.msgpack", params, norm.init(3), BETA)
 
 
 def test_best_lap_policy_follows_the_fastest_finished_lap(tmp_path, monkeypatch):
@@ -108,7 +124,7 @@ def test_best_lap_policy_follows_the_fastest_finished_lap(tmp_path, monkeypatch)
     assert (path.name, label) == (train.BEST_POLICY, "best")
     _, stats_t = evaluate._templates(trainer)
     params_t, _ = evaluate._templates(trainer)
-    p, _, _ = ckpt.load_policy(path, params_t, stats_t, config.policy_dist)
+    p, _, _ = ckpt.load_policy(path, params_t, stats_t, config)
     np.testing.assert_allclose(
         p["params"]["trunk_0"]["kernel"],
         4.0 * np.asarray(model_params["params"]["trunk_0"]["kernel"]),
@@ -122,3 +138,26 @@ def test_best_falls_back_to_latest_and_says_so(tmp_path):
     assert label.startswith("latest (no finished evaluation lap")
     with pytest.raises(FileNotFoundError, match="--checkpoint takes 'best'"):
         evaluate.resolve_checkpoint(tmp_path / "elsewhere", "latest")
+
+
+def test_resume_drops_a_best_lap_found_after_the_checkpoint(tmp_path):
+    params, stats = _policy()
+
+    def best_at(steps, lap):
+        meta = {"env_steps": steps, "lap_time": lap}
+        ckpt.export_policy(tmp_path / train.BEST_POLICY, params, stats, BETA, meta)
+
+    best_at(1000, 95.0)
+    train.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1500 steps
+    best_at(1800, 91.0)  # an evaluation after it, then a crash
+    # Resumed from 1500: the 91 s lap belongs to iterations that are redone.
+    assert train.best_for_resume(tmp_path, 1500) == 95.0
+    assert ckpt.policy_meta(tmp_path / train.BEST_POLICY)["env_steps"] == 1000
+    # Without a best at the checkpoint, the later one is removed.
+    (tmp_path / train.BEST_AT_CHECKPOINT).unlink()
+    best_at(1800, 91.0)
+    assert train.best_for_resume(tmp_path, 1500) == math.inf
+    assert not (tmp_path / train.BEST_POLICY).exists()
+    # A best from before the checkpoint stays.
+    best_at(1200, 93.0)
+    assert train.best_for_resume(tmp_path, 1500) == 93.0

@@ -143,7 +143,7 @@ def test_minibatch_step_reduces_the_loss_on_a_fixed_batch():
     state = opt.init(params)
     first, _ = ppo.loss_fn(params, model.apply, batch, config, key)
     step = jax.jit(
-        lambda p, o: ppo.minibatch_step(p, o, batch, model.apply, opt, config)
+        lambda p, o: ppo.minibatch_step(p, o, batch, model.apply, opt, config, key)
     )
     for _ in range(20):
         params, state, metrics = step(params, state)
@@ -155,7 +155,7 @@ def test_minibatch_step_reduces_the_loss_on_a_fixed_batch():
 def test_every_preset_sends_sb3s_clipped_action_by_default():
     for name, p in cfg.PRESETS.items():
         assert p.policy_dist == "clipped_gaussian" and not p.normalize_obs, name
-    with pytest.raises(ValueError, match="policy_dist must be one of"):
+    with pytest.raises(ValueError, match="unknown policy_dist 'gamma'"):
         cfg.preset("cpu", policy_dist="gamma").validate()
     with pytest.raises(ValueError, match="normalize_obs must be true or false"):
         cfg.preset("cpu", normalize_obs="yes").validate()
