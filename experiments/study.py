@@ -241,12 +241,18 @@ def run_summary(run_dir: Path) -> dict:
         "final_distance": last["distance"] if last else math.nan,
         "max_distance": max((e["distance"] for e in evals), default=math.nan),
         "first_det_steps": first_det["env_steps"] if first_det else None,
+        "first_det_minutes": minutes(
+            next(r for r in rows if int(r["env_steps"]) >= first_det["env_steps"])
+        )
+        if first_det
+        else math.nan,
         "first_sampled_steps": int(first_sampled["env_steps"])
         if first_sampled
         else None,
         "first_sampled_minutes": minutes(first_sampled),
         "best_sampled_lap": min(
-            (_num(r["lap_time_explored_best"]) for r in rows), default=math.nan
+            (x for r in rows if math.isfinite(x := _num(r["lap_time_explored_best"]))),
+            default=math.nan,
         ),
         "wall_minutes": minutes(rows[-1]) if rows else math.nan,
         "best_eval": best,
@@ -277,25 +283,37 @@ def _fmt(x, spec=".2f", none="-"):
     return format(x, spec)
 
 
+def _millions(steps) -> str:
+    return "-" if steps is None else f"{steps / 1e6:.1f} M"
+
+
+def _at(steps, minutes) -> str:
+    """'12.3 M (41 min)': env steps and training wall time."""
+    return "-" if steps is None else f"{steps / 1e6:.1f} M ({minutes:.0f} min)"
+
+
 def summarize_select() -> str:
     base = RESULTS / "select"
     runs = [run_summary(p) for p in sorted(base.glob("*")) if p.is_dir()]
     lines = [
-        "| option | car | seed | env steps | best det. lap [s] | at step | final det. "
-        "| max det. distance [m] | first sampled lap (steps) | best sampled lap [s] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| option | car | seed | env steps | wall [min] | best det. lap [s] | at step "
+        "| final det. lap [s] | max det. distance [m] | first det. lap at | first "
+        "sampled lap at | best sampled lap [s] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     options: dict[str, list[dict]] = {}
     for r in runs:
         opt = r["policy_dist"] + (" + obs norm" if r["normalize_obs"] else "")
         options.setdefault(opt, []).append(r)
         first = r["first_sampled_steps"]
+        det = r["first_det_steps"]
         lines.append(
             f"| {opt} | {r['car']} | {r['seed']} | {r['env_steps'] / 1e6:.1f} M | "
-            f"{_fmt(r['best_lap'])} | "
-            f"{_fmt(r['best_lap_steps'] and r['best_lap_steps'] / 1e6, '.1f')} M | "
+            f"{_fmt(r['wall_minutes'], '.0f')} | {_fmt(r['best_lap'])} | "
+            f"{_millions(r['best_lap_steps'])} | "
             f"{_fmt(r['final_lap'])} | {_fmt(r['max_distance'], '.0f')} | "
-            f"{_fmt(first and first / 1e6, '.1f')} M | "
+            f"{_at(det, r['first_det_minutes'])} | "
+            f"{_at(first, r['first_sampled_minutes'])} | "
             f"{_fmt(r['best_sampled_lap'])} |"
         )
     lines += [
