@@ -1,17 +1,27 @@
 """Checkpoints of a run: the whole training state, and policy exports.
 
-Two kinds of file, each written atomically (a temporary file, flushed and fsynced,
-then renamed over the old one), so a crash leaves the previous complete file:
+Two kinds of file, each one self-contained unit written atomically (a temporary file,
+flushed and fsynced, then renamed over the old one), so a crash at any moment leaves
+the previous complete file:
 
-* ``checkpoint.npz`` + ``checkpoint.json``: the whole :class:`a4wd_jax.ppo.TrainState`
-  (parameters, optimizer, env states, observation statistics, RNG, counters), for
-  ``--resume``. Leaves are stored in the order of the state's pytree.
+* ``checkpoint.msgpack``: the whole :class:`a4wd_jax.ppo.TrainState` (parameters,
+  optimizer, env states, observation statistics, RNG, counters) for ``--resume``, with
+  its metadata (iteration, env steps, the latest evaluation) in the same file. Leaves
+  are keyed by their path in the state's pytree (``params/params/Dense_0/kernel``,
+  ``env_state/info/rng``, ...), never by position. Outputs that every env step
+  recomputes from the state (``info/telemetry``, ``info/final_obs``:
+  :data:`DERIVED`) are not stored; they are restored as zeros.
 * a **policy export** (``best_policy.msgpack``, ``policy.msgpack``): what a
   deterministic lap needs and nothing else, keyed by name, in one file: the network
   parameters, the observation statistics (``normalize_obs``), the policy's distribution
-  kind and a JSON metadata record (env steps, iteration, lap time). Serialised with
-  flax's msgpack (no pickle). A file whose names or shapes do not match the
-  configuration's network is refused with the first mismatching key.
+  kind and a JSON metadata record (env steps, iteration, lap time).
+
+Both are flax msgpack (no pickle) with a format number. A file whose names, shapes
+or dtypes do not match the configuration's is refused with the first mismatching key
+(in the state's order: parameters first). JSON inside is written with
+``allow_nan=False`` (NaN as null).
+Runs of the first trainer (``checkpoint.npz`` + ``checkpoint.json``, leaves by
+position) are still read by :func:`load_legacy_checkpoint`.
 """
 
 from __future__ import annotations
@@ -25,6 +35,11 @@ import numpy as np
 from flax import serialization
 
 POLICY_FORMAT = 1
+STATE_FORMAT = 2  # format 1: the positional checkpoint.npz of the first trainer
+CHECKPOINT = "checkpoint.msgpack"
+LEGACY = ("checkpoint.npz", "checkpoint.json")
+# Per-step outputs of the env state, recomputed by every step (not stored).
+DERIVED = ("env_state/info/telemetry/", "env_state/info/final_obs")
 
 
 class CheckpointError(ValueError):
@@ -38,6 +53,14 @@ def _write_atomic(path: Path, data: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:  # pragma: no cover - directories cannot be fsynced everywhere
+        pass
 
 
 def _gather(tree):
@@ -50,42 +73,158 @@ def _gather(tree):
     return [np.asarray(jax.device_get(x)) for x in leaves]
 
 
+def _name(entry) -> str:
+    for attr in ("name", "key", "idx"):
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    return str(entry)
+
+
+def key_of(path) -> str:
+    """A pytree path as a name: ``params/params/Dense_0/kernel``."""
+    return "/".join(_name(k) for k in path)
+
+
+def named_leaves(tree) -> dict:
+    """{name: leaf} of a pytree (names from :func:`key_of`)."""
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {key_of(p): x for p, x in flat}
+
+
+def is_derived(name: str) -> bool:
+    return any(name == d or name.startswith(d) for d in DERIVED)
+
+
+def _check_match(have: dict, want: dict, where: str) -> None:
+    """CheckpointError naming the first key that differs in name or array.
+
+    Keys are checked in the template's order (``want``: a training state's
+    parameters first), then any unexpected stored key (sorted).
+    """
+    for name in [*want, *sorted(set(have) - set(want))]:
+        if name not in have:
+            raise CheckpointError(f"{where}: missing {name!r}")
+        if name not in want:
+            raise CheckpointError(f"{where}: unexpected {name!r}")
+        a, b = np.asarray(have[name]), want[name]
+        if a.dtype != b.dtype:
+            raise CheckpointError(f"{where}: {name!r} is {a.dtype}, expected {b.dtype}")
+        if a.shape != tuple(b.shape):
+            raise CheckpointError(
+                f"{where}: {name!r} has shape {list(a.shape)}, expected {list(b.shape)}"
+            )
+
+
+def _put(value: np.ndarray, ref):
+    """``value`` as a global array with the template's sharding (if it has one)."""
+    sharding = getattr(ref, "sharding", None)
+    if sharding is None:
+        return jax.numpy.asarray(value)
+    return jax.make_array_from_callback(value.shape, sharding, lambda i: value[i])
+
+
 # The whole training state.
 
 
-def save_checkpoint(run_dir: Path, ts, extra: dict) -> Path:
-    """Write the whole training state ``ts`` (and ``extra`` as JSON) atomically."""
-    arrays = {f"leaf_{i:05d}": x for i, x in enumerate(_gather(ts))}
-    path = run_dir / "checkpoint.npz"
+def save_checkpoint(run_dir: Path, ts, meta: dict) -> Path:
+    """Write the whole training state ``ts`` and ``meta`` (JSON) as one atomic file.
+
+    Returns:
+      The checkpoint's path (``run_dir/checkpoint.msgpack``). Only process 0 writes.
+    """
+    from a4wd_jax.analysis import json_safe
+
+    names = list(named_leaves(ts))
+    arrays = dict(zip(names, _gather(ts), strict=True))
+    path = Path(run_dir) / CHECKPOINT
     if jax.process_index() != 0:
         return path
-    tmp = run_dir / "checkpoint.tmp.npz"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    meta = {"num_leaves": len(arrays), **extra}
-    tmp_meta = run_dir / "checkpoint.tmp.json"
-    tmp_meta.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, path)
-    os.replace(tmp_meta, run_dir / "checkpoint.json")
+    record = {
+        "format": STATE_FORMAT,
+        "meta": json.dumps(json_safe(meta), allow_nan=False),
+        "state": {k: v for k, v in arrays.items() if not is_derived(k)},
+    }
+    _write_atomic(path, serialization.msgpack_serialize(record))
+    for name in LEGACY:  # a converted run keeps one checkpoint, the new one
+        (Path(run_dir) / name).unlink(missing_ok=True)
     return path
+
+
+def read_checkpoint(path: Path) -> tuple[dict, dict]:
+    """(arrays by name, metadata) of a checkpoint file; CheckpointError if not one."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint {path}")
+    try:
+        record = serialization.msgpack_restore(path.read_bytes())
+        fmt, state = record["format"], record["state"]
+        meta = json.loads(record["meta"])
+    except Exception as e:  # msgpack raises several unrelated types on bad bytes
+        kind = type(e).__name__
+        raise CheckpointError(f"{path}: not a checkpoint ({kind}: {e})") from None
+    if fmt != STATE_FORMAT:
+        raise CheckpointError(f"{path}: format {fmt}, this code reads {STATE_FORMAT}")
+    return state, meta
 
 
 def load_checkpoint(run_dir: Path, template) -> tuple:
     """Restore a state with the template's structure, shapes, dtypes and shardings.
 
+    ``template`` may hold arrays or ``jax.ShapeDtypeStruct`` (from ``eval_shape``;
+    give them a ``sharding`` to place the restored arrays). A run of the first trainer
+    (``checkpoint.npz``) is read by :func:`load_legacy_checkpoint`.
+
     Returns:
-      (state, the metadata of ``checkpoint.json``).
+      (state, metadata).
+
+    Raises:
+      CheckpointError: no checkpoint, a corrupt one, another format, or a key, shape
+        or dtype that does not match the template (the first such key is named).
     """
-    path = run_dir / "checkpoint.npz"
+    run_dir = Path(run_dir)
+    path = run_dir / CHECKPOINT
+    if not path.exists() and (run_dir / LEGACY[0]).exists():
+        return load_legacy_checkpoint(run_dir, template)
     if not path.exists():
-        raise CheckpointError(f"no checkpoint in {run_dir} (expected {path.name})")
+        raise CheckpointError(
+            f"no checkpoint in {run_dir} (expected {CHECKPOINT}; a run stopped before "
+            "its first checkpoint cannot be resumed: start it again with --overwrite)"
+        )
+    stored, meta = read_checkpoint(path)
+    want = {k: v for k, v in named_leaves(template).items() if not is_derived(k)}
+    _check_match(stored, want, str(path))
+    leaves = []
+    for name, ref in named_leaves(template).items():
+        if is_derived(name):
+            value = np.zeros(ref.shape, ref.dtype)
+        else:
+            value = np.asarray(stored[name])
+        leaves.append(_put(value, ref))
+    treedef = jax.tree_util.tree_structure(template)
+    return jax.tree_util.tree_unflatten(treedef, leaves), meta
+
+
+def checkpoint_meta(run_dir: Path) -> dict | None:
+    """The metadata of ``run_dir``'s checkpoint (either format); None if it has none."""
+    run_dir = Path(run_dir)
+    if (run_dir / CHECKPOINT).exists():
+        return read_checkpoint(run_dir / CHECKPOINT)[1]
+    if (run_dir / LEGACY[1]).exists():
+        try:
+            return json.loads((run_dir / LEGACY[1]).read_text())
+        except ValueError as e:
+            raise CheckpointError(f"{run_dir / LEGACY[1]}: {e}") from None
+    return None
+
+
+def load_legacy_checkpoint(run_dir: Path, template) -> tuple:
+    """Read the first trainer's ``checkpoint.npz`` (leaves by position) + JSON."""
+    path = run_dir / LEGACY[0]
     leaves, treedef = jax.tree_util.tree_flatten(template)
     try:
         with np.load(path) as data:
             stored = [data[f"leaf_{i:05d}"] for i in range(len(data.files))]
-        meta = json.loads((run_dir / "checkpoint.json").read_text())
+        meta = json.loads((run_dir / LEGACY[1]).read_text())
     except (OSError, ValueError, KeyError) as e:
         raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
     if len(stored) != len(leaves):
@@ -99,7 +238,7 @@ def load_checkpoint(run_dir: Path, template) -> tuple:
                 f"{path}: array {i} is {value.dtype}{list(value.shape)}, "
                 f"expected {ref.dtype}{list(ref.shape)}"
             )
-        restored.append(jax.device_put(value, ref.sharding))
+        restored.append(_put(value, ref))
     return jax.tree_util.tree_unflatten(treedef, restored), meta
 
 
@@ -140,30 +279,11 @@ def export_policy(path: Path, params, obs_stats, config, meta: dict) -> Path:
     return Path(path)
 
 
-def _key(path) -> str:
-    return "/".join(str(getattr(k, "key", k)) for k in path)
-
-
 def _match(stored, template, where: str):
     """``stored`` (nested dicts of arrays) restored onto ``template``'s structure."""
-    want = {_key(p): x for p, x in jax.tree_util.tree_flatten_with_path(template)[0]}
-    have = {_key(p): x for p, x in jax.tree_util.tree_flatten_with_path(stored)[0]}
-    for name in sorted(set(want) | set(have)):
-        if name not in have:
-            raise CheckpointError(f"{where}: missing {name!r}")
-        if name not in want:
-            raise CheckpointError(f"{where}: unexpected {name!r}")
-        a, b = np.asarray(have[name]), want[name]
-        if a.dtype != b.dtype:
-            raise CheckpointError(f"{where}: {name!r} is {a.dtype}, expected {b.dtype}")
-        if a.shape != tuple(b.shape):
-            raise CheckpointError(
-                f"{where}: {name!r} has shape {list(a.shape)}, expected {list(b.shape)}"
-            )
-    leaves = [
-        np.asarray(have[_key(p)])
-        for p, x in jax.tree_util.tree_flatten_with_path(template)[0]
-    ]
+    want, have = named_leaves(template), named_leaves(stored)
+    _check_match(have, want, where)
+    leaves = [np.asarray(have[name]) for name in want]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
 

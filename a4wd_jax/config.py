@@ -96,8 +96,27 @@ class TrainConfig:
     def num_minibatches(self) -> int:
         return self.batch_size // self.minibatch_size
 
+    def check_types(self) -> TrainConfig:
+        """Raise ValueError naming the first field whose value has the wrong type."""
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            want = _TYPES[field.type]
+            if field.type == "float | None" and value is None:
+                continue
+            ok = isinstance(value, want) and not (
+                isinstance(value, bool) and want in (int, (int, float))
+            )
+            if ok and want is tuple:
+                ok = all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+            if not ok:
+                raise ValueError(
+                    f"{field.name} must be {_TYPE_NAMES[field.type]}, got {value!r}"
+                )
+        return self
+
     def validate(self, num_devices: int = 1) -> TrainConfig:
         """Raise ValueError naming the first bad field; return self."""
+        self.check_types()
         positive = (
             "num_envs",
             "rollout_steps",
@@ -181,7 +200,9 @@ class TrainConfig:
         return self
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+        return json.dumps(
+            dataclasses.asdict(self), indent=2, sort_keys=True, allow_nan=False
+        )
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
@@ -201,6 +222,24 @@ class TrainConfig:
                 data[name] = tuple(data[name])
         return cls(**data)
 
+
+# The annotation of each field (a string: postponed annotations) -> accepted types.
+_TYPES = {
+    "str": str,
+    "int": int,
+    "bool": bool,
+    "float": (int, float),
+    "float | None": (int, float),
+    "tuple[int, ...]": tuple,
+}
+_TYPE_NAMES = {
+    "str": "a string",
+    "int": "an integer",
+    "bool": "true or false",
+    "float": "a number",
+    "float | None": "a number or null",
+    "tuple[int, ...]": "a list of integers",
+}
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(

@@ -10,6 +10,7 @@ and writes to ``--out`` (default ``RUN_DIR/evaluation``):
 * ``summary.json``: per lap: finished, lap time [s], distance [m], termination reason,
   steps, top speed [m/s], peak combined g; plus the run, checkpoint and env steps.
 
+Evaluation drives one env on one device, whatever the device count of training.
 Lap ``i`` resets the env with key ``PRNGKey(i)``: with the standing start the laps are
 identical (the policy and the physics are deterministic); with ``start="random"`` each
 lap starts elsewhere.
@@ -19,8 +20,9 @@ lap starts elsewhere.
 * ``best`` (default): ``best_policy.msgpack``, the policy of the run's fastest
   deterministic evaluation lap; a run without a finished evaluation lap falls back to
   ``latest`` and says so;
-* ``latest``: ``policy.msgpack`` of the latest checkpoint (runs older than the policy
-  exports: the whole training state in ``checkpoint.npz``);
+* ``latest``: ``policy.msgpack`` of the latest checkpoint (else the policy inside
+  the whole training state, ``checkpoint.msgpack``, or an old run's
+  ``checkpoint.npz``);
 * a path: a policy export (``.msgpack``) or a folder holding one of the above.
 
 The best of some 200 evaluations is an optimistic estimate of a policy's lap: report
@@ -42,10 +44,9 @@ from a4wd_jax.config import TrainConfig
 
 
 def load_config(run_dir: Path) -> TrainConfig:
-    path = Path(run_dir) / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    return TrainConfig.from_json(path.read_text())
+    from a4wd_jax.rundir import RunDir
+
+    return RunDir(run_dir).config()
 
 
 def _templates(trainer):
@@ -58,16 +59,10 @@ def _templates(trainer):
 
 
 def _from_state_checkpoint(trainer, folder: Path):
-    """(params, obs_stats, meta) from a whole-state ``checkpoint.npz``."""
+    """(params, obs_stats, meta) from a whole-state checkpoint (either format)."""
     from a4wd_jax import checkpoint as ckpt
 
-    config = trainer.config
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    shapes = jax.eval_shape(trainer._init_state, jax.random.PRNGKey(config.seed))
-    template = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), shapes
-    )
-    ts, meta = ckpt.load_checkpoint(folder, template)
+    ts, meta = ckpt.load_checkpoint(folder, trainer.state_template())
     return ts.params, ts.obs_stats, meta
 
 
@@ -89,12 +84,14 @@ def resolve_checkpoint(run_dir: Path, checkpoint: str) -> tuple[Path, str]:
     folder = run_dir if checkpoint == "latest" else Path(checkpoint)
     if folder.suffix == ".msgpack" and folder.is_file():
         return folder, note
-    for name in (LATEST_POLICY, "checkpoint.npz"):
+    from a4wd_jax.checkpoint import CHECKPOINT, LEGACY
+
+    for name in (LATEST_POLICY, CHECKPOINT, LEGACY[0]):
         if (folder / name).exists():
             return folder / name, note
     raise FileNotFoundError(
         f"no policy in {folder}: --checkpoint takes 'best', 'latest', a .msgpack "
-        f"policy or a folder holding {LATEST_POLICY} or checkpoint.npz"
+        f"policy or a folder holding {LATEST_POLICY} or {CHECKPOINT}"
     )
 
 
@@ -109,9 +106,11 @@ def restore(run_dir: Path, checkpoint: str = "best"):
 
     run_dir = Path(run_dir)
     config = load_config(run_dir)
-    trainer = train.Trainer(config)
+    # One device: evaluation drives a single env, so a run trained on several
+    # devices (or with an env count they divide) is evaluated anywhere.
+    trainer = train.Trainer(config, devices=jax.devices()[:1])
     path, label = resolve_checkpoint(run_dir, checkpoint)
-    if path.name == "checkpoint.npz":
+    if path.name in (ckpt.CHECKPOINT, ckpt.LEGACY[0]):
         params, stats, meta = _from_state_checkpoint(trainer, path.parent)
     else:
         params_t, stats_t = _templates(trainer)
@@ -181,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--laps must be >= 1")
     try:
         summary = evaluate(args.run_dir, args.checkpoint, args.laps, args.out)
-    except (FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError, TypeError) as e:  # CheckpointError, TrackError too
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{summary['checkpoint']} policy, {summary['env_steps']} env steps")

@@ -13,16 +13,28 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
 1. The two edge polylines are cut into chunks of ``chunk`` consecutive segments. Each
    chunk gets a tight box in its own frame (along its chord and across it). This
    depends only on the track, so under `jax.vmap` it is computed once per call.
-2. Only the chunks whose centre-line samples lie within ``window`` samples (metres at
-   the loaders' 1 m spacing) of ``s_hint`` are considered. A ray that starts on the
-   road leaves it through the road strip itself, so the edge it crosses first is
-   never more than about the ray's length (300 m) of arc away from the car; the
-   default window, 360, leaves a margin for the inside of bends. A ray that starts
-   off the road and would enter a part of the track more than ``window`` of arc away
-   is not seen (it reads where it enters the nearby road, or 300 m); such a car is
-   at most 1.3 m off the road before the off-track rule (|track_pos| > 1.2) ends its
-   episode. A larger ``window``, up to half the track, removes the assumption at a
-   proportional cost.
+2. A ray only meets edge segments within ``window`` samples of arc of the car's
+   sample (the one that holds ``s_hint``): the ``ceil(window / chunk)`` chunks to
+   either side of the car's chunk are gathered, and inside them every segment beyond
+   the window is masked off, so the set is exactly the segments ``j`` with
+   ``|j - i| <= window`` (periodic) wherever the car sits in its chunk. The default,
+   448 (14 chunks of 32; metres at the loaders' 1 m spacing), is sized by the ray: a
+   ray that starts on the road leaves it through the road strip itself, at most 300
+   m along the ray, and meanwhile covers at most 300 m / (1 - curvature * d) of arc,
+   more than 300 m only on the inside of a bend; 448 leaves 148 m (49 %) for that,
+   and holds every segment that the earlier whole-chunk window did (416 to 447 to
+   either side, depending on where the car sat in its chunk).
+   Being local is what lets a figure-eight work (TORCS's wheel-2, see
+   `track.crossings`): at the crossing, a bridge that the planar model flattens, the
+   other pass's edges lie a whole lobe of arc away and never block the ray. This
+   holds for every pose from which a ray can reach the crossing (300 m) when both
+   lobes are longer than about ``window`` + 300 m + the crossing's own extent (wheel-2:
+   2565 m and 3640 m; a shorter lobe would put the other pass inside the window). A
+   ray that starts off the road and would enter a part of the track more than
+   ``window`` of arc away is not seen (it reads where it enters the nearby road, or
+   300 m); such a car is at most 1.3 m off the road before the off-track rule
+   (|track_pos| > 1.2) ends its episode. A larger ``window``, up to half the track,
+   removes the assumption at a proportional cost (and gives up the figure-eight).
 3. Every ray is tested against the boxes (a slab test), and the ``candidates`` boxes
    that it enters first are tested exactly, segment by segment. A crossing in any other
    chunk lies beyond where the ray entered that chunk's box, so the answer is exact
@@ -43,6 +55,7 @@ from a4wd_jax.track import Track, edges
 N_RAYS = 17
 RAY_ANGLES = np.linspace(-math.pi / 2.0, math.pi / 2.0, N_RAYS)  # [rad] from yaw
 MAX_RANGE = 300.0  # [m] cap of every ray
+WINDOW = 448  # [-] half width in samples of the edges a ray can meet (module doc, 2.)
 _BOX_MARGIN = 1e-3  # [m] box inflation against float32 rounding
 _FAR = 1e30  # [m] stands for 'no entry' (finite, so that index bits survive)
 
@@ -113,7 +126,7 @@ def scan_checked(
     y,
     yaw,
     s_hint,
-    window: int = 360,
+    window: int = WINDOW,
     chunk: int = 32,
     candidates: int = 3,
 ):
@@ -124,8 +137,8 @@ def scan_checked(
         x, y: [m] the CG's position (scalars).
         yaw: [rad] the car's heading.
         s_hint: [m] the car's arc length (e.g. from `track.project`).
-        window: [-] static half width of the edges considered, in samples (metres
-            at the loaders' default 1 m spacing).
+        window: [-] static half width, in samples of arc around the car's (metres
+            at the loaders' default 1 m spacing), of the edges a ray can meet.
         chunk: [-] static number of edge segments per box.
         candidates: [-] static number of boxes tested exactly per ray.
 
@@ -134,12 +147,17 @@ def scan_checked(
     """
     vx, vy, box = _edge_chunks(track, chunk)
     n_chunks = vx.shape[1]
-    # Window of chunks around the hint, the same for both edges.
-    half = int(math.ceil(window / chunk)) + 1
-    half = min(half, (n_chunks - 1) // 2)
-    c0 = jnp.floor(jnp.mod(s_hint, track.length) / track.spacing).astype(jnp.int32)
-    c0 = c0 // chunk
-    ids = (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks  # [W]
+    # The chunks that hold the segments within `window` of the car's sample i0, the
+    # same for both edges (all of them on a track shorter than the window).
+    n = track.n
+    i0 = jnp.floor(jnp.mod(s_hint, track.length) / track.spacing).astype(jnp.int32)
+    i0 = i0 % n
+    half = int(math.ceil(window / chunk))
+    if 2 * half + 1 >= n_chunks:
+        ids = jnp.arange(n_chunks, dtype=jnp.int32)
+    else:
+        c0 = i0 // chunk
+        ids = (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks  # [W]
     wb = box[:, ids]  # [2, W, 8]
     wb = wb.reshape(-1, 8)  # [2W, 8]
     x = jnp.asarray(x, jnp.float32)
@@ -200,6 +218,10 @@ def scan_checked(
         sx[..., 1:],
         sy[..., 1:],
     )
+    # Only the segments within the window (the chunks at its ends hold some beyond).
+    j = cid[..., None] * chunk + jnp.arange(chunk, dtype=jnp.int32)  # [17, K, chunk]
+    lag = (j - i0) % n
+    t = jnp.where((lag <= window) | (lag >= n - window), t, jnp.inf)
     t = t.min(axis=(1, 2))
     dist = jnp.minimum(t, MAX_RANGE)
     exact = (dist <= next_entry) | (next_entry >= MAX_RANGE)
@@ -212,7 +234,7 @@ def scan(
     y,
     yaw,
     s_hint,
-    window: int = 360,
+    window: int = WINDOW,
     chunk: int = 32,
     candidates: int = 3,
 ):
@@ -226,8 +248,8 @@ def scan(
         x, y: [m] the CG's position (scalars).
         yaw: [rad] the car's heading, CCW from +x.
         s_hint: [m] the car's arc length, e.g. from `track.project`.
-        window: [-] static half width of the edges considered, in samples (metres
-            at the loaders' default 1 m spacing).
+        window: [-] static half width, in samples of arc around the car's (metres
+            at the loaders' default 1 m spacing), of the edges a ray can meet.
         chunk: [-] static number of edge segments per box.
         candidates: [-] static number of boxes tested exactly per ray.
 

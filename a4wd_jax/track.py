@@ -19,6 +19,11 @@ with the road half widths and, per side, the border (curb or grass edge), the si
   border of style `wall` (brondehach's pit wall) is a wall at the road's edge: its
   border and the side beyond it get zero width, so the barrier face is the road edge.
   Elevation, banking and the pit lane are ignored: the model is planar.
+  A loop must close: its end within 5 m of its start and its net turn a multiple
+  of 360 deg (`check_closed`): +-360 deg for a circuit, 0 for a figure-eight such as
+  TORCS's wheel-2, whose crossing is a bridge that the planar model flattens; `project`
+  and `lidar.scan` look only near the car in arc length, so the other pass at the
+  crossing is neither projected on nor seen.
 - TUMFTM race-track database CSV (``x_m, y_m, w_tr_right_m, w_tr_left_m``): a periodic
   cubic spline through the points gives heading and curvature; the CSV has no border,
   side or barrier, so a 5 m grass side and a barrier beyond it are assumed.
@@ -38,6 +43,7 @@ import dataclasses
 import json
 import math
 import re
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -335,11 +341,14 @@ class _Section:
         if unit not in _UNITS:
             raise TrackError(f"{source}: unknown unit {unit!r} of {self.name}/{key}")
         try:
-            return float(val) * _UNITS[unit]
+            value = float(val) * _UNITS[unit]
         except ValueError as err:
             raise TrackError(
                 f"{source}: {self.name}/{key} = {val!r} is no number"
             ) from err
+        if not math.isfinite(value):
+            raise TrackError(f"{source}: {self.name}/{key} = {val!r} is not finite")
+        return value
 
     def str(self, key: str, default):
         return self.attrs[key][1] if key in self.attrs else default
@@ -409,8 +418,284 @@ class TorcsBuild:
     surfaces: dict  # name -> (friction, rolling resistance)
 
 
+_SIDES = ("Left", "Right")
+_MAX_STEPS = 100_000  # [-] sub-segments of one segment beyond which a file is refused
+
+
+@dataclass(frozen=True)
+class TorcsSide:
+    """One side (Left or Right) of the road as a TORCS segment inherits it.
+
+    Every value not set by a segment is carried over from the segment before it, then
+    from `Main Track`; `side_width` is the side's width where the previous segment
+    ended, which is where the next one starts unless it sets a ``start width``.
+    """
+
+    side_surface: str = "grass"
+    side_width: float = 0.0  # [m]
+    border_surface: str = "grass"
+    border_width: float = 0.0  # [m]
+    border_style: str = "plan"
+    barrier_style: str = "fence"
+    barrier_width: float = 0.0  # [m] (a fence has none; read, not used: planar)
+
+
+def _check_file(path: Path) -> None:
+    """Refuse a missing or empty file with a `TrackError` naming it."""
+    if not path.is_file():
+        raise TrackError(f"{path}: no such file")
+    try:
+        size = path.stat().st_size
+    except OSError as err:
+        raise TrackError(f"{path}: cannot read ({err.strerror})") from err
+    if size == 0:
+        raise TrackError(f"{path}: empty file")
+
+
+def parse_torcs_xml(path: str | Path) -> _Section:
+    """The GfParm tree of a TORCS XML file (entities resolved, see `_read_xml_text`).
+
+    Raises:
+        TrackError: a missing, empty, truncated or otherwise malformed file.
+    """
+    path = Path(path)
+    _check_file(path)
+    text = _read_xml_text(path)
+    if not text.strip():
+        raise TrackError(f"{path}: empty file")
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as err:
+        raise TrackError(f"{path}: malformed or truncated XML ({err})") from err
+    top = _Section("params")
+    top.merge(root, str(path))
+    return top
+
+
+def torcs_sections(top: _Section, src: str) -> tuple[_Section, _Section]:
+    """`Main Track` and its `Track Segments`, checking the file's version.
+
+    Raises:
+        TrackError: either section missing, no segments, or a version below 3.
+    """
+    main = top.sub("Main Track")
+    if main is None:
+        raise TrackError(f"{src}: no 'Main Track' section")
+    segs = main.sub("Track Segments")
+    if segs is None or not segs.children:
+        raise TrackError(f"{src}: no segments in 'Main Track/Track Segments'")
+    header = top.sub("Header")
+    version = header.num("version", 4, src) if header else 4
+    if int(version) < 3:
+        raise TrackError(f"{src}: track version {version:g}; only version 4 is read")
+    return main, segs
+
+
+def torcs_surfaces(top: _Section, src: str) -> dict[str, tuple[float, float]]:
+    """Surface name -> (friction, rolling resistance) of the `Surfaces` section."""
+    surfaces: dict[str, tuple[float, float]] = {}
+    sec = top.sub("Surfaces")
+    if sec is not None:
+        for nm, sub in sec.children.items():
+            surfaces[nm] = (
+                sub.num("friction", _TORCS_DEFAULT_FRICTION, src),
+                sub.num("rolling resistance", _TORCS_DEFAULT_ROLLING, src),
+            )
+    return surfaces
+
+
+def _surface(surfaces: dict, name: str) -> tuple[float, float]:
+    return surfaces.get(name, (_TORCS_DEFAULT_FRICTION, _TORCS_DEFAULT_ROLLING))
+
+
+def torcs_side_defaults(main: _Section, sd: str, src: str) -> TorcsSide:
+    """The side ``sd`` ("Left" or "Right") as `Main Track` sets it."""
+    side = main.sub(f"{sd} Side") or _Section("")
+    border = main.sub(f"{sd} Border") or _Section("")
+    barrier = main.sub(f"{sd} Barrier") or _Section("")
+    style = barrier.str("style", "fence")
+    return TorcsSide(
+        side_surface=side.str("surface", "grass"),
+        side_width=side.num("width", 0.0, src),
+        border_surface=border.str("surface", "grass"),
+        border_width=border.num("width", 0.0, src),
+        border_style=border.str("style", "plan"),
+        barrier_style=style,
+        barrier_width=0.0 if style == "fence" else barrier.num("width", 0.5, src),
+    )
+
+
+def torcs_segment_side(
+    prev: TorcsSide, seg: _Section, sd: str, where: str, src: str
+) -> tuple[TorcsSide, float, float]:
+    """The side ``sd`` of one segment (TORCS's addSides, read on its first step).
+
+    Returns:
+        (side, start, end): the state the next segment inherits, and the side's width
+        at this segment's start and end [m].
+
+    Raises:
+        TrackError: a negative side or border width.
+    """
+    sec = seg.sub(f"{sd} Side") or _Section("")
+    start = sec.num("start width", prev.side_width, src)
+    end = sec.num("end width", sec.num("width", start, src), src)
+    side_surface = sec.str("surface", prev.side_surface)
+    sec = seg.sub(f"{sd} Border") or _Section("")
+    border_width = sec.num("width", prev.border_width, src)
+    border_surface = sec.str("surface", prev.border_surface)
+    border_style = sec.str("style", prev.border_style)
+    sec = seg.sub(f"{sd} Barrier") or _Section("")
+    barrier_style = sec.str("style", prev.barrier_style)
+    barrier_width = (
+        0.0 if barrier_style == "fence" else sec.num("width", prev.barrier_width, src)
+    )
+    if min(start, end, border_width) < 0.0:
+        raise TrackError(
+            f"{where}: negative {sd.lower()} side or border width "
+            f"(side {start:g} to {end:g} m, border {border_width:g} m)"
+        )
+    side = TorcsSide(
+        side_surface=side_surface,
+        side_width=end,
+        border_surface=border_surface,
+        border_width=border_width,
+        border_style=border_style,
+        barrier_style=barrier_style,
+        barrier_width=barrier_width,
+    )
+    return side, start, end
+
+
+def torcs_segment_shape(
+    seg: _Section, kind: str, where: str, src: str
+) -> tuple[float, float, float, float]:
+    """(length [m], radius [m], end radius [m], arc [rad]) of one segment.
+
+    A straight has radius, end radius and arc 0; a turn's length is its arc times
+    its mean radius (what TORCS's ``length`` is before the sub-steps).
+
+    Raises:
+        TrackError: an unknown type, a turn without positive radii and arc, or a
+            non-positive length.
+    """
+    if kind == "str":
+        length = seg.num("lg", 0.0, src)
+        radius = radius_end = arc = 0.0
+    elif kind in ("lft", "rgt"):
+        radius = seg.num("radius", 0.0, src)
+        radius_end = seg.num("end radius", radius, src)
+        arc = seg.num("arc", 0.0, src)
+        if not (radius > 0.0 and radius_end > 0.0 and arc > 0.0):
+            raise TrackError(
+                f"{where}: a turn needs positive radius and arc (radius {radius:g} m, "
+                f"end radius {radius_end:g} m, arc {math.degrees(arc):g} deg)"
+            )
+        length = (radius + radius_end) / 2.0 * arc
+    else:
+        raise TrackError(f"{where}: unknown type {kind!r} (want str, lft or rgt)")
+    if not length > 0.0:
+        raise TrackError(f"{where}: non-positive length {length:g} m")
+    return length, radius, radius_end, arc
+
+
+def torcs_segment_steps(
+    seg: _Section, length: float, global_step: float, where: str, src: str
+) -> int:
+    """How many sub-segments TORCS cuts a segment into (``profil steps [length]``)."""
+    if seg.str("profil", "spline") == "spline":
+        steps = int(seg.num("profil steps", 1.0, src))
+        if steps == 1:
+            step_len = seg.num("profil steps length", global_step, src)
+            steps = int(length / step_len) + 1 if step_len else 1
+    else:
+        steps = 1
+    if steps > _MAX_STEPS:
+        raise TrackError(f"{where}: {steps} profile steps, more than {_MAX_STEPS}")
+    return max(steps, 1)
+
+
+def torcs_sub_segments(
+    kind: str, length: float, radius: float, radius_end: float, arc: float, steps: int
+) -> tuple[float, list[float]]:
+    """The common sub-segment length [m] and each sub-segment's signed arc [rad].
+
+    In a turn whose radius changes the radii step linearly from ``radius`` to
+    ``radius_end`` and the common length is scaled so that the sub-arcs add up to
+    ``arc`` (see the module docstring); a straight's sub-arcs are 0.
+    """
+    cur_len = length / steps
+    cur_arc = arc / steps
+    dradius = (radius_end - radius) / steps
+    if radius_end != radius and steps != 1:
+        dradius = (radius_end - radius) / (steps - 1)
+        tmp = sum(cur_len / (radius + k * dradius) for k in range(steps))
+        cur_len *= arc / tmp
+    if kind == "str":
+        return cur_len, [0.0] * steps
+    sign = 1.0 if kind == "lft" else -1.0
+    arcs = []
+    r = radius
+    for _ in range(steps):
+        arcs.append(sign * (cur_len / r if dradius != 0.0 else cur_arc))
+        r += dradius
+    return cur_len, arcs
+
+
+def torcs_segment_pieces(
+    sub_len: float,
+    sub_arcs: list[float],
+    half_width: float,
+    sides: dict[str, tuple[TorcsSide, float, float]],
+    road: tuple[float, float],
+    surfaces: dict,
+) -> list[Piece]:
+    """The `Piece`s of one segment's sub-segments.
+
+    Side widths step linearly from the segment's start to its end width. A border of
+    style "wall" (brondehach's pit wall) is a wall at the road's edge, as TORCS
+    collides with it: that border and the side beyond it get zero width.
+    """
+    border, start, end = {}, {}, {}
+    for sd in _SIDES:
+        side, sw, ew = sides[sd]
+        wall = side.border_style == "wall"
+        border[sd] = 0.0 if wall else side.border_width
+        start[sd], end[sd] = (0.0, 0.0) if wall else (sw, ew)
+    steps = len(sub_arcs)
+    pieces = []
+    for k, sub_arc in enumerate(sub_arcs):
+        pieces.append(
+            Piece(
+                length=sub_len,
+                curvature=sub_arc / sub_len if sub_arc != 0.0 else 0.0,
+                width=(half_width, half_width),
+                border=(border["Left"], border["Right"]),
+                side_start=tuple(
+                    start[sd] + k * (end[sd] - start[sd]) / steps for sd in _SIDES
+                ),
+                side_end=tuple(
+                    start[sd] + (k + 1) * (end[sd] - start[sd]) / steps for sd in _SIDES
+                ),
+                road=road,
+                border_surface=tuple(
+                    _surface(surfaces, sides[sd][0].border_surface) for sd in _SIDES
+                ),
+                side_surface=tuple(
+                    _surface(surfaces, sides[sd][0].side_surface) for sd in _SIDES
+                ),
+            )
+        )
+    return pieces
+
+
 def read_torcs(path: str | Path) -> TorcsBuild:
     """Parse a TORCS version-4 track XML into sub-segments as TORCS builds them.
+
+    The steps, each a function of its own: `parse_torcs_xml`, `torcs_sections`,
+    `torcs_surfaces`, `torcs_side_defaults`, then per segment `torcs_segment_shape`,
+    `torcs_segment_steps`, `torcs_sub_segments`, `torcs_segment_side` and
+    `torcs_segment_pieces`.
 
     Args:
         path: the track XML.
@@ -419,62 +704,21 @@ def read_torcs(path: str | Path) -> TorcsBuild:
         A `TorcsBuild`.
 
     Raises:
-        TrackError: unreadable or malformed XML, a missing `Main Track` or `Track
-            Segments`, an unknown segment type, or non-positive lengths or radii.
+        TrackError: missing, empty, unreadable or malformed XML, a missing `Main
+            Track` or `Track Segments`, an unknown segment type, non-positive
+            lengths or radii, or negative widths.
     """
     path = Path(path)
     src = str(path)
-    text = _read_xml_text(path)
-    try:
-        root = ET.fromstring(text)
-    except ET.ParseError as err:
-        raise TrackError(f"{src}: malformed or truncated XML ({err})") from err
-    top = _Section("params")
-    top.merge(root, src)
-    main = top.sub("Main Track")
-    segs = main.sub("Track Segments") if main else None
-    if main is None or segs is None or not segs.children:
-        raise TrackError(f"{src}: no 'Main Track/Track Segments' section")
-    header = top.sub("Header")
-    version = header.num("version", 4, src) if header else 4
-    if int(version) < 3:
-        raise TrackError(f"{src}: track version {version:g}; only version 4 is read")
-
-    surf_sec = top.sub("Surfaces")
-    surfaces: dict[str, tuple[float, float]] = {}
-    if surf_sec is not None:
-        for nm, sec in surf_sec.children.items():
-            surfaces[nm] = (
-                sec.num("friction", _TORCS_DEFAULT_FRICTION, src),
-                sec.num("rolling resistance", _TORCS_DEFAULT_ROLLING, src),
-            )
-
-    def surface(name: str) -> tuple[float, float]:
-        return surfaces.get(name, (_TORCS_DEFAULT_FRICTION, _TORCS_DEFAULT_ROLLING))
-
+    top = parse_torcs_xml(path)
+    main, segs = torcs_sections(top, src)
+    surfaces = torcs_surfaces(top, src)
     width = main.num("width", 15.0, src)
     if not width > 0.0:
-        raise TrackError(f"{src}: non-positive road width {width}")
-    wi2 = width / 2.0
+        raise TrackError(f"{src}: non-positive road width {width:g} m")
     global_step = main.num("profil steps length", 0.0, src)
     road_mat = main.str("surface", "asphalt")
-
-    sides = ("Left", "Right")
-    side_mat, side_end, border_w, border_mat = {}, {}, {}, {}
-    barrier_style, barrier_w, border_style = {}, {}, {}
-    for sd in sides:
-        sec = main.sub(f"{sd} Side") or _Section("")
-        side_mat[sd] = sec.str("surface", "grass")
-        side_end[sd] = sec.num("width", 0.0, src)
-        sec = main.sub(f"{sd} Border") or _Section("")
-        border_mat[sd] = sec.str("surface", "grass")
-        border_w[sd] = sec.num("width", 0.0, src)
-        border_style[sd] = sec.str("style", "plan")
-        sec = main.sub(f"{sd} Barrier") or _Section("")
-        barrier_style[sd] = sec.str("style", "fence")
-        barrier_w[sd] = (
-            0.0 if barrier_style[sd] == "fence" else sec.num("width", 0.5, src)
-        )
+    state = {sd: torcs_side_defaults(main, sd, src) for sd in _SIDES}
 
     pieces: list[Piece] = []
     total_turn = 0.0
@@ -486,96 +730,25 @@ def read_torcs(path: str | Path) -> TorcsBuild:
         n_segments += 1
         where = f"{src}: segment {seg_name!r}"
         road_mat = seg.str("surface", road_mat)
-        if kind == "str":
-            length = seg.num("lg", 0.0, src)
-            radius = radius_end = arc = 0.0
-        elif kind in ("lft", "rgt"):
-            radius = seg.num("radius", 0.0, src)
-            radius_end = seg.num("end radius", radius, src)
-            arc = seg.num("arc", 0.0, src)
-            if not (radius > 0.0 and radius_end > 0.0 and arc > 0.0):
-                raise TrackError(f"{where}: a turn needs positive radius and arc")
-            length = (radius + radius_end) / 2.0 * arc
-        else:
-            raise TrackError(f"{where}: unknown type {kind!r} (want str, lft or rgt)")
-        if not length > 0.0:
-            raise TrackError(f"{where}: non-positive length")
-
-        if seg.str("profil", "spline") == "spline":
-            steps = int(seg.num("profil steps", 1.0, src))
-            if steps == 1:
-                step_len = seg.num("profil steps length", global_step, src)
-                steps = int(length / step_len) + 1 if step_len else 1
-        else:
-            steps = 1
-        steps = max(steps, 1)
-        cur_len = length / steps
-        cur_arc = arc / steps
-        dradius = (radius_end - radius) / steps
-        if radius_end != radius and steps != 1:
-            dradius = (radius_end - radius) / (steps - 1)
-            tmp = sum(cur_len / (radius + k * dradius) for k in range(steps))
-            cur_len *= arc / tmp
-
-        # Sides, borders and barriers: read on the segment's first step (addSides).
-        sw, ew = {}, {}
-        for sd in sides:
-            sec = seg.sub(f"{sd} Side") or _Section("")
-            s0 = sec.num("start width", side_end[sd], src)
-            w = sec.num("width", s0, src)
-            sw[sd] = s0
-            ew[sd] = side_end[sd] = sec.num("end width", w, src)
-            side_mat[sd] = sec.str("surface", side_mat[sd])
-            sec = seg.sub(f"{sd} Border") or _Section("")
-            border_w[sd] = sec.num("width", border_w[sd], src)
-            border_mat[sd] = sec.str("surface", border_mat[sd])
-            border_style[sd] = sec.str("style", border_style[sd])
-            sec = seg.sub(f"{sd} Barrier") or _Section("")
-            barrier_style[sd] = sec.str("style", barrier_style[sd])
-            if barrier_style[sd] == "fence":
-                barrier_w[sd] = 0.0
-            else:
-                barrier_w[sd] = sec.num("width", barrier_w[sd], src)
-            if min(sw[sd], ew[sd], border_w[sd]) < 0.0:
-                raise TrackError(f"{where}: negative side or border width")
-
-        # A border of style "wall" (brondehach's pit wall) is a wall at the road's
-        # edge, as TORCS collides with it: nothing beyond it can be driven on.
-        wall = {sd: border_style[sd] == "wall" for sd in sides}
-        eff_border = {sd: 0.0 if wall[sd] else border_w[sd] for sd in sides}
-        sw = {sd: 0.0 if wall[sd] else sw[sd] for sd in sides}
-        ew = {sd: 0.0 if wall[sd] else ew[sd] for sd in sides}
-
-        sign = {"str": 0.0, "lft": 1.0, "rgt": -1.0}[kind]
-        r = radius
-        for k in range(steps):
-            if kind != "str":
-                sub_arc = cur_len / r if dradius != 0.0 else cur_arc
-                curv = sign * sub_arc / cur_len
-                total_turn += sign * sub_arc
-                r += dradius
-            else:
-                curv = 0.0
-            pieces.append(
-                Piece(
-                    length=cur_len,
-                    curvature=curv,
-                    width=(wi2, wi2),
-                    border=(eff_border["Left"], eff_border["Right"]),
-                    side_start=tuple(
-                        sw[sd] + k * (ew[sd] - sw[sd]) / steps for sd in sides
-                    ),
-                    side_end=tuple(
-                        sw[sd] + (k + 1) * (ew[sd] - sw[sd]) / steps for sd in sides
-                    ),
-                    road=surface(road_mat),
-                    border_surface=tuple(surface(border_mat[sd]) for sd in sides),
-                    side_surface=tuple(surface(side_mat[sd]) for sd in sides),
-                )
-            )
+        length, radius, radius_end, arc = torcs_segment_shape(seg, kind, where, src)
+        steps = torcs_segment_steps(seg, length, global_step, where, src)
+        sub_len, sub_arcs = torcs_sub_segments(
+            kind, length, radius, radius_end, arc, steps
+        )
+        sides = {}
+        for sd in _SIDES:
+            sides[sd] = torcs_segment_side(state[sd], seg, sd, where, src)
+            state[sd] = sides[sd][0]
+        for sub_arc in sub_arcs:
+            total_turn += sub_arc
+        road = _surface(surfaces, road_mat)
+        pieces += torcs_segment_pieces(
+            sub_len, sub_arcs, width / 2.0, sides, road, surfaces
+        )
     if not pieces:
         raise TrackError(f"{src}: no segments with a 'type'")
     _, (xe, ye, he) = _integrate_pieces(pieces)
+    header = top.sub("Header")
     return TorcsBuild(
         pieces=pieces,
         length=float(sum(p.length for p in pieces)),
@@ -588,18 +761,43 @@ def read_torcs(path: str | Path) -> TorcsBuild:
     )
 
 
+CLOSURE_GAP = 5.0  # [m] largest gap between a TORCS loop's end and its start
+CLOSURE_TURN = 0.05  # [rad] largest miss of the net turn from a multiple of 360 deg
+
+
+def check_closed(build: TorcsBuild, source: str) -> int:
+    """Refuse a TORCS build whose loop does not close; return its winding number.
+
+    A loop closes when its end lies within `CLOSURE_GAP` of its start and its net
+    turn is within `CLOSURE_TURN` of a multiple of 360 deg: +-1 for an ordinary
+    circuit, 0 for a figure-eight such as TORCS's wheel-2 (whose crossing is a
+    bridge; the model is planar, see `crossings`).
+
+    Returns:
+        The net turn in whole turns (+ counter-clockwise).
+
+    Raises:
+        TrackError: a gap or a net turn beyond those tolerances.
+    """
+    winding = round(build.total_turn / (2.0 * math.pi))
+    miss = build.total_turn - 2.0 * math.pi * winding
+    if build.closure_distance > CLOSURE_GAP or abs(miss) > CLOSURE_TURN:
+        raise TrackError(
+            f"{source}: the loop does not close (gap {build.closure_distance:.2f} m, "
+            f"net turn {math.degrees(build.total_turn):.2f} deg; want a gap under "
+            f"{CLOSURE_GAP:g} m and a multiple of 360 deg)"
+        )
+    return winding
+
+
 def load_torcs(path: str | Path, spacing: float = 1.0) -> Track:
     """Load a TORCS version-4 track XML as a `Track` (see the module docstring).
 
     Raises:
-        TrackError: a file that is not a closed TORCS road track.
+        TrackError: a file that is not a closed TORCS road track (`check_closed`).
     """
     build = read_torcs(path)
-    if build.closure_distance > 5.0 or abs(abs(build.total_turn) - 2 * math.pi) > 0.05:
-        raise TrackError(
-            f"{path}: the loop does not close (gap {build.closure_distance:.2f} m, "
-            f"net turn {math.degrees(build.total_turn):.2f} deg)"
-        )
+    check_closed(build, str(path))
     return from_pieces(build.pieces, spacing, name=Path(path).stem, source=str(path))
 
 
@@ -647,6 +845,36 @@ def _spline_eval(u, p, m, q):
     return val, d1, d2
 
 
+def read_tumftm_rows(path: str | Path) -> np.ndarray:
+    """The rows of a TUMFTM CSV as a float64 array [n, 4], checked for shape and NaN.
+
+    Raises:
+        TrackError: a missing or empty file, no data rows, a column count other than
+            4 (in any row), or NaN or non-numeric values.
+    """
+    path = Path(path)
+    _check_file(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numpy warns on a file of comments only
+            raw = np.genfromtxt(
+                path, delimiter=",", comments="#", dtype=np.float64, ndmin=2
+            )
+    except (OSError, ValueError) as err:
+        why = " ".join(str(err).split())  # numpy's message spans lines
+        raise TrackError(f"{path}: cannot read as a TUMFTM CSV ({why})") from err
+    if raw.size == 0:
+        raise TrackError(f"{path}: no data rows")
+    if raw.shape[1] != 4:
+        raise TrackError(
+            f"{path}: {raw.shape[1]} columns, want 4 "
+            "(x_m, y_m, w_tr_right_m, w_tr_left_m)"
+        )
+    if not np.all(np.isfinite(raw)):
+        raise TrackError(f"{path}: NaN or missing values")
+    return raw
+
+
 def load_tumftm(path: str | Path, spacing: float = 1.0) -> Track:
     """Load a TUMFTM race-track CSV (``x_m, y_m, w_tr_right_m, w_tr_left_m``).
 
@@ -658,20 +886,12 @@ def load_tumftm(path: str | Path, spacing: float = 1.0) -> Track:
     first point is at the origin with heading 0.
 
     Raises:
-        TrackError: unreadable file, fewer than 5 points, NaN, non-positive widths or
-            repeated points.
+        TrackError: a file that `read_tumftm_rows` refuses, fewer than 5 points,
+            non-positive widths or repeated points.
     """
     path = Path(path)
     src = str(path)
-    try:
-        raw = np.genfromtxt(path, delimiter=",", comments="#", dtype=np.float64)
-    except (OSError, ValueError) as err:
-        raise TrackError(f"{src}: cannot read as a TUMFTM CSV ({err})") from err
-    raw = np.atleast_2d(raw)
-    if raw.size == 0 or raw.shape[1] < 4:
-        raise TrackError(f"{src}: want 4 columns x_m, y_m, w_tr_right_m, w_tr_left_m")
-    if not np.all(np.isfinite(raw[:, :4])):
-        raise TrackError(f"{src}: NaN or missing values")
+    raw = read_tumftm_rows(path)
     pts, wr, wl = raw[:, :2], raw[:, 2], raw[:, 3]
     if np.hypot(*(pts[-1] - pts[0])) < 1e-6:
         pts, wr, wl = pts[:-1], wr[:-1], wl[:-1]
@@ -859,6 +1079,9 @@ def project(track: Track, x, y, s_hint, window: int = 16):
     exact on the polyline when the true foot point lies in that window, i.e. when
     ``s_hint`` is within ``window * spacing`` of the answer (a car moves less than 5 m
     per 0.05 s agent step). Works across the start line (s wraps modulo ``length``).
+    Being local in arc length is also what keeps the two passes of a figure-eight's
+    crossing apart (see `crossings`): a point on the crossing projects on the pass
+    that the hint is on, since the other pass is a whole lobe away in arc.
     For one point; `jax.vmap` it over cars.
 
     Args:
@@ -880,7 +1103,11 @@ def project(track: Track, x, y, s_hint, window: int = 16):
 
 
 def locate(track: Track, x, y):
-    """Like `project` but searching every segment (cost O(N)); for resets and tests."""
+    """Like `project` but searching every segment (cost O(N)); for resets and tests.
+
+    At a figure-eight's crossing it returns whichever pass is nearer (either, on the
+    crossing itself); follow a car with `project` and its previous ``s`` instead.
+    """
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     return _nearest_on_segments(track, x, y, jnp.arange(track.n, dtype=jnp.int32))
@@ -924,3 +1151,45 @@ def edges(track: Track):
         track.x - nx * track.width_right,
         track.y - ny * track.width_right,
     )
+
+
+def crossings(track: Track, chunk: int = 32) -> np.ndarray:
+    """Where the centre line crosses itself: the bridge of a figure-eight (numpy).
+
+    The model is planar, so the two passes of a crossing meet in one plane; what keeps
+    them apart is that `project` and `lidar.scan` only look at the centre line and
+    edges near the car in arc length. An ordinary circuit has no crossing.
+
+    Args:
+        track: the track (the centre line is the closed polyline through its samples).
+        chunk: [-] segments per box of the broad phase.
+
+    Returns:
+        [K, 2] float64 arc lengths [m] of the two passes of each crossing, the
+        smaller first, sorted by it; shape (0, 2) when there is none.
+    """
+    p = np.stack([np.asarray(track.x), np.asarray(track.y)], 1).astype(np.float64)
+    n = p.shape[0]
+    e = np.roll(p, -1, axis=0) - p
+    lo = np.minimum(p, p + e)
+    hi = np.maximum(p, p + e)
+    n_chunks = -(-n // chunk)
+    cl = np.stack([lo[c * chunk : (c + 1) * chunk].min(0) for c in range(n_chunks)])
+    ch = np.stack([hi[c * chunk : (c + 1) * chunk].max(0) for c in range(n_chunks)])
+    over = np.all((cl[:, None] <= ch[None, :]) & (cl[None, :] <= ch[:, None]), -1)
+    found = []
+    for ca, cb in np.argwhere(np.triu(over)):
+        i = np.arange(ca * chunk, min((ca + 1) * chunk, n))[:, None]
+        j = np.arange(cb * chunk, min((cb + 1) * chunk, n))[None, :]
+        den = e[i, 0] * e[j, 1] - e[i, 1] * e[j, 0]
+        wx, wy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (wx * e[j, 1] - wy * e[j, 0]) / den
+            u = (wx * e[i, 1] - wy * e[i, 0]) / den
+        apart = ((j - i) % n > 1) & ((i - j) % n > 1) & (j > i)
+        hit = apart & (np.abs(den) > 1e-12) & (t >= 0) & (t < 1) & (u >= 0) & (u < 1)
+        for a, b in np.argwhere(hit):
+            found.append((i[a, 0] + t[a, b], j[0, b] + u[a, b]))
+    ds = float(track.length) / n
+    out = np.array(sorted(found), dtype=np.float64).reshape(-1, 2) * ds
+    return out

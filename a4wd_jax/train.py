@@ -41,7 +41,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from a4wd_jax import analysis, ppo, wrappers
+from a4wd_jax import analysis, ppo, rundir, wrappers
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import distributions as dist
 from a4wd_jax import normalization as obs_norm
@@ -82,8 +82,8 @@ def build_model(config: TrainConfig, action_size: int) -> ActorCritic:
     )
 
 
-def _mesh():
-    return Mesh(np.asarray(jax.devices()), ("envs",))
+def _mesh(devices=None):
+    return Mesh(np.asarray(jax.devices() if devices is None else devices), ("envs",))
 
 
 def make_shard(mesh: Mesh):
@@ -104,8 +104,9 @@ def make_shard(mesh: Mesh):
 class Trainer:
     """Compiled pieces of one configuration: init, iterations, evaluation."""
 
-    def __init__(self, config: TrainConfig):
-        self.mesh = _mesh()
+    def __init__(self, config: TrainConfig, devices=None):
+        """Args: devices: the devices to shard the envs over (default: all)."""
+        self.mesh = _mesh(devices)
         self.config = config.validate(self.mesh.devices.size)
         self.env, self.batched_env = build_env(config)
         self.model = build_model(config, self.env.action_size)
@@ -153,6 +154,27 @@ class Trainer:
 
     def init(self, seed: int) -> ppo.TrainState:
         return self._init(jax.random.PRNGKey(seed))
+
+    def state_template(self):
+        """The training state's shapes, dtypes and shardings, without computing it.
+
+        ``jax.eval_shape`` of :meth:`init` (nothing is compiled or run): what a
+        checkpoint is restored onto. Leaves with a leading env axis are split over
+        the mesh, the rest replicated.
+        """
+        shapes = jax.eval_shape(self._init_state, jax.random.PRNGKey(0))
+        n = self.mesh.devices.size
+        split = NamedSharding(self.mesh, P("envs"))
+        whole = NamedSharding(self.mesh, P())
+        num_envs = self.config.num_envs
+
+        def spec(path, x):
+            in_env = path and getattr(path[0], "name", None) == "env_state"
+            env_axis = in_env and x.ndim >= 1 and x.shape[0] == num_envs
+            sharding = split if (n > 1 and env_axis) else whole
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+
+        return jax.tree_util.tree_map_with_path(spec, shapes)
 
     def run(self, ts: ppo.TrainState):
         """``iterations_per_call`` iterations in one compiled call.
@@ -268,63 +290,31 @@ def best_lap(run_dir: Path) -> float:
 # Logging
 
 
-def _complete(row: dict) -> bool:
-    """A CSV row that was written whole (a crash can cut the last line short)."""
-    return None not in row.values() and str(row.get("iteration", "")).isdigit()
-
-
 class MetricsLog:
     """metrics.csv (appended on resume) and TensorBoard scalars.
 
-    On resume (``keep_rows``: the checkpoint's iteration, ``keep_steps``: its env
-    steps) the rows, evaluation summaries and TensorBoard events written after the
-    checkpoint are dropped, so the resumed run's logs read as one uninterrupted run.
-    Only process 0 writes (several hosts).
+    On resume (``keep_steps``: the checkpoint's env steps) TensorBoard events written
+    after the checkpoint are purged (the CSV and evaluation logs are trimmed by
+    :meth:`a4wd_jax.rundir.RunDir.trim`). Only process 0 writes (several hosts).
     """
 
-    def __init__(
-        self,
-        run_dir: Path,
-        keep_rows: int | None = None,
-        keep_steps: int | None = None,
-    ):
-        self.path = run_dir / "metrics.csv"
+    def __init__(self, run_dir: Path, keep_steps: int | None = None):
+        self.path = run_dir / rundir.METRICS
         self.fields: list[str] | None = None
         self.enabled = jax.process_index() == 0
         self.tb = None
         if not self.enabled:
             return
-        if keep_rows is not None and self.path.exists():
+        if keep_steps is not None and self.path.exists():
             with open(self.path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if _complete(r)]
-            self.fields = list(rows[0].keys()) if rows else None
-            rows = [r for r in rows if int(r["iteration"]) <= keep_rows]
-            self._rewrite(rows)
-            summary = run_dir / "evals" / "summary.jsonl"
-            if summary.exists():
-                lines = [
-                    line
-                    for line in summary.read_text().splitlines()
-                    if line.strip() and json.loads(line)["env_steps"] <= keep_steps
-                ]
-                summary.write_text("".join(f"{line}\n" for line in lines))
+                self.fields = csv.DictReader(f).fieldnames
         try:
             from tensorboardX import SummaryWriter
 
             purge = None if keep_steps is None else keep_steps + 1
-            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
+            self.tb = SummaryWriter(str(run_dir / rundir.TB), purge_step=purge)
         except ImportError:  # pragma: no cover - tensorboardX is a dependency
             pass
-
-    def _rewrite(self, rows):
-        if self.fields is None:
-            return
-        tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fields)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, self.path)
 
     def write(self, row: dict) -> None:
         if not self.enabled:
@@ -425,6 +415,39 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
     return out
 
 
+def restore(trainer: Trainer, run: rundir.RunDir, command=None):
+    """The state to resume from ``run``'s checkpoint, and its last evaluation.
+
+    The template comes from ``eval_shape`` (nothing is compiled or run). The resume
+    is recorded in ``run.json`` with the config changes (only
+    :data:`a4wd_jax.rundir.RESUMABLE` fields may change), the logs are trimmed back
+    to the checkpoint, and ``policy.msgpack`` is rewritten from it (a crash between
+    the checkpoint and its export leaves an older export).
+
+    Returns:
+      (state, the evaluation columns of the latest evaluation before the
+      checkpoint, the env steps of that evaluation or None).
+    """
+    config = trainer.config
+    ts, meta = ckpt.load_checkpoint(run.path, trainer.state_template())
+    iteration, steps = int(ts.iteration), int(ts.env_steps)
+    if int(meta["iteration"]) != iteration or int(meta["env_steps"]) != steps:
+        raise ckpt.CheckpointError(
+            f"{run.path}: the checkpoint's record (iteration {meta['iteration']}) "
+            f"does not belong to its state (iteration {iteration})"
+        )
+    run.record_resume(config, iteration, steps, command)
+    run.trim(iteration, steps)
+    exploited = no_evaluation()
+    saved = dict(meta.get("last_evaluation", meta.get("exploited", {})))
+    eval_steps = saved.pop("env_steps", None)
+    exploited.update(
+        {k: math.nan if v is None else v for k, v in saved.items() if k in exploited}
+    )
+    ckpt.export_policy(run / LATEST_POLICY, ts.params, ts.obs_stats, config, meta)
+    return ts, exploited, eval_steps
+
+
 def train(
     config: TrainConfig,
     run_dir: str | Path,
@@ -432,67 +455,52 @@ def train(
     progress: bool = True,
     stop_after_iterations: int | None = None,
     trainer: Trainer | None = None,
+    command: list[str] | None = None,
+    overwrite: bool = False,
 ) -> ppo.TrainState:
     """Train until ``config.total_steps`` env steps; returns the final state.
 
     Args:
-      config: the run's configuration (on resume, the one saved in ``run_dir``).
-      run_dir: the run directory (created if needed).
+      config: the run's configuration (on resume: the saved one, with at most the
+        fields of :data:`a4wd_jax.rundir.RESUMABLE` changed).
+      run_dir: the run directory (created if needed; a new run needs it empty).
       resume: continue from ``run_dir``'s checkpoint.
       progress: show a progress bar.
       stop_after_iterations: stop (with a checkpoint) after this many compiled calls,
         as if interrupted; for tests.
       trainer: a :class:`Trainer` of the same configuration to reuse (saves the
         compilation).
+      command: the command line to record (default ``sys.argv``).
+      overwrite: a new run may replace an earlier run's files in ``run_dir``.
+
+    Raises:
+      RunDirError: the folder is in use (new run) or a fixed field changed (resume).
+      CheckpointError: no usable checkpoint on resume. TrainingError: a non-finite
+        loss or parameters.
     """
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "evals").mkdir(exist_ok=True)
+    run = rundir.RunDir(run_dir)
     if trainer is None or trainer.config != config:
         trainer = Trainer(config)
-    ts = trainer.init(config.seed)
-    exploited = no_evaluation()
+    eval_steps = None
     if resume:
-        ts, meta = ckpt.load_checkpoint(run_dir, ts)
-        if int(meta["iteration"]) != int(ts.iteration):
-            raise TrainingError(
-                f"{run_dir}: checkpoint.json (iteration {meta['iteration']}) does not "
-                f"belong to checkpoint.npz (iteration {int(ts.iteration)})"
-            )
-        saved = meta.get("exploited", {})
-        exploited.update({k: math.nan if v is None else v for k, v in saved.items()})
-        log = MetricsLog(
-            run_dir, keep_rows=int(ts.iteration), keep_steps=int(ts.env_steps)
-        )
-        last_good = run_dir / "checkpoint.npz"
+        ts, exploited, eval_steps = restore(trainer, run, command)
+        log = MetricsLog(run.path, keep_steps=int(ts.env_steps))
+        last_good = run / ckpt.CHECKPOINT
+        best = {"lap_time": best_for_resume(run.path, int(ts.env_steps))}
     else:
-        if (run_dir / "checkpoint.npz").exists():
-            raise TrainingError(
-                f"{run_dir} already holds a run: continue it with --resume {run_dir} "
-                "or choose another --out"
-            )
-        leftovers = sorted(
-            p.name for p in run_dir.iterdir() if p.name != "evals" or any(p.iterdir())
-        )
-        if leftovers:
-            raise TrainingError(
-                f"{run_dir} is not empty ({', '.join(leftovers)}) but holds no "
-                "checkpoint: choose another --out or remove it"
-            )
+        run.create(config, command, overwrite)
+        ts = trainer.init(config.seed)
+        exploited = no_evaluation()
+        log = MetricsLog(run.path)
         last_good = None
-        if jax.process_index() == 0:
-            (run_dir / "config.json").write_text(config.to_json())
-        log = MetricsLog(run_dir)
-
-    best = {
-        "lap_time": best_for_resume(run_dir, int(ts.env_steps)) if resume else math.inf
-    }
+        best = {"lap_time": math.inf}
+    run_dir = run.path
 
     def checkpoint(state):
         meta = {
             "iteration": int(state.iteration),
             "env_steps": int(state.env_steps),
-            "exploited": analysis.json_safe(exploited),
+            "last_evaluation": {"env_steps": eval_steps, **exploited},
         }
         path = ckpt.save_checkpoint(run_dir, state, meta)
         ckpt.export_policy(
@@ -503,10 +511,12 @@ def train(
 
     interrupted = {"flag": False}
 
-    def on_sigint(signum, frame):
+    def on_signal(signum, frame):
         interrupted["flag"] = True
 
-    old_handler = signal.signal(signal.SIGINT, on_sigint)
+    old_handlers = {
+        sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
     bar = None
     if progress and jax.process_index() == 0:
         from tqdm import tqdm
@@ -540,6 +550,7 @@ def train(
             )
             if eval_due:
                 exploited = evaluation_step(trainer, ts, run_dir, best)
+                eval_steps = int(ts.env_steps)
             first_iteration = int(ts.iteration) - n_iter
             for i in range(n_iter):
                 row = _row(
@@ -575,7 +586,8 @@ def train(
                 f"--resume {run_dir}"
             )
     finally:
-        signal.signal(signal.SIGINT, old_handler)
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
         if bar is not None:
             bar.close()
         log.close()
@@ -597,11 +609,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--track", help="shipped track name or a TORCS XML / TUMFTM CSV path"
     )
-    p.add_argument("--preset", default="cpu", help=f"one of {sorted(PRESETS)}")
+    p.add_argument(
+        "--preset", help=f"one of {sorted(PRESETS)} (default cpu)", default=None
+    )
     p.add_argument("--total-steps", type=int, help="env steps to train for")
     p.add_argument("--seed", type=int)
     p.add_argument("--out", default=None, help="run directory (default runs/<time>)")
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    p.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the run in DIR (only --total-steps, --eval-every and "
+        "--set for total_steps/eval_every/checkpoint_every may change)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="let a new run replace an earlier run's files in --out",
+    )
     p.add_argument("--eval-every", type=int, help="env steps between evaluation laps")
     p.add_argument(
         "--set",
@@ -619,16 +643,20 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args) -> TrainConfig:
+_FLAGS = (
+    ("envs", "num_envs"),
+    ("car", "car"),
+    ("track", "track"),
+    ("total_steps", "total_steps"),
+    ("seed", "seed"),
+    ("eval_every", "eval_every"),
+)
+
+
+def _overrides(args) -> dict:
+    """The config fields given on the command line (flags and ``--set``)."""
     overrides = {}
-    for flag, name in (
-        ("envs", "num_envs"),
-        ("car", "car"),
-        ("track", "track"),
-        ("total_steps", "total_steps"),
-        ("seed", "seed"),
-        ("eval_every", "eval_every"),
-    ):
+    for flag, name in _FLAGS:
         value = getattr(args, flag)
         if value is not None:
             overrides[name] = value
@@ -643,38 +671,80 @@ def config_from_args(args) -> TrainConfig:
         if isinstance(value, list):
             value = tuple(value)
         overrides[name.strip().replace("-", "_")] = value
-    return preset(args.preset, **overrides)
+    if isinstance(overrides.get("track"), str):
+        overrides["track"] = _track_argument(overrides["track"])
+    return overrides
+
+
+def _track_argument(track: str) -> str:
+    """A track path made absolute (so resume and evaluate work from anywhere)."""
+    from a4wd_jax.track import SHIPPED
+
+    if track in SHIPPED:
+        return track
+    return str(Path(track).expanduser().resolve())
+
+
+def config_from_args(args) -> TrainConfig:
+    return preset(args.preset or "cpu", **_overrides(args))
+
+
+def resume_config(args) -> tuple[rundir.RunDir, TrainConfig]:
+    """The saved config of ``--resume DIR`` with the changes the flags ask for.
+
+    Raises:
+      ValueError: a flag that cannot be used with ``--resume`` (named), or a change
+        of a field that is fixed for the run.
+    """
+    run = rundir.RunDir(args.resume)
+    for flag in ("out", "preset"):
+        if getattr(args, flag) is not None:
+            raise ValueError(
+                f"--{flag} cannot be used with --resume (the run stays in "
+                f"{run.path} with its saved config)"
+            )
+    if args.overwrite:
+        raise ValueError("--overwrite cannot be used with --resume")
+    saved = run.config()
+    overrides = _overrides(args)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+    config = dataclasses.replace(saved, **overrides)
+    rundir.check_resumable(saved, config)
+    return run, config
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    command = [sys.argv[0], *(sys.argv[1:] if argv is None else argv)]
+    from a4wd_jax.track import TrackError
+
     try:
         if args.distributed:
             jax.distributed.initialize()
         if args.resume:
-            run_dir = Path(args.resume)
-            cfg_path = run_dir / "config.json"
-            if not cfg_path.exists():
-                raise TrainingError(f"--resume {run_dir}: no config.json there")
-            config = TrainConfig.from_json(cfg_path.read_text())
-            if args.total_steps is not None:
-                config = dataclasses.replace(config, total_steps=args.total_steps)
+            run, config = resume_config(args)
         else:
             config = config_from_args(args)
-            run_dir = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+            run = rundir.RunDir(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         config.validate(len(jax.devices()))
-        from a4wd_jax.track import TrackError
-
         try:
             ts = train(
-                config, run_dir, resume=bool(args.resume), progress=not args.no_progress
+                config,
+                run.path,
+                resume=bool(args.resume),
+                progress=not args.no_progress,
+                command=command,
+                overwrite=args.overwrite,
             )
         except TrackError as e:
             raise ValueError(str(e)) from None
-    except (ValueError, TypeError, TrainingError) as e:
+    except (ValueError, TypeError, OSError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"done: {int(ts.env_steps)} env steps, run directory {run_dir}")
+    print(f"done: {int(ts.env_steps)} env steps, run directory {run.path}")
     return 0
 
 

@@ -116,18 +116,21 @@ def export(run: Run) -> Path:
 
 
 def steps_done(run_dir: Path) -> int:
-    meta = run_dir / "checkpoint.json"
-    return json.loads(meta.read_text())["env_steps"] if meta.exists() else 0
+    from a4wd_jax.checkpoint import checkpoint_meta
+
+    meta = checkpoint_meta(run_dir) if run_dir.is_dir() else None
+    return 0 if meta is None else int(meta["env_steps"])
 
 
 def train_run(run: Run, deadline: float) -> bool:
     """Train ``run`` until its budget or the deadline; True when it is complete."""
     from a4wd_jax import config as cfg
     from a4wd_jax import train
+    from a4wd_jax.rundir import RunDir
 
     run_dir = RUNS / run.stage / run.name
     config = cfg.preset("cpu", **run.overrides).validate()
-    resume = (run_dir / "checkpoint.npz").exists()
+    resume = RunDir(run_dir).has_checkpoint()
     if run_dir.exists() and not resume:
         # Stopped before its first checkpoint: nothing to continue, start afresh.
         shutil.rmtree(run_dir)

@@ -50,7 +50,7 @@ def test_mismatches_are_one_line_errors_naming_the_key(tmp_path):
     params, stats = _policy()
     path = ckpt.export_policy(tmp_path / "p.msgpack", params, stats, BETA, {})
     wider, _ = _policy(trunk=(16,))
-    # Keys are compared in name order: policy_head's kernel is the first to differ.
+    # Keys are compared in the tree's (name) order: policy_head's kernel differs first.
     with pytest.raises(ckpt.CheckpointError, match="'params/policy_head/kernel' has"):
         ckpt.load_policy(path, wider, norm.init(3), BETA)
     deeper, _ = _policy(trunk=(8, 8))
@@ -73,8 +73,12 @@ def test_mismatches_are_one_line_errors_naming_the_key(tmp_path):
         ckpt.load_policy(hpath, params, norm.init(3), BETA)
     gauss, _ = _policy(dist="tanh_gaussian")
     gpath = ckpt.export_policy(tmp_path / "g.msgpack", gauss, stats, BETA, {})
-    with pytest.raises(ckpt.CheckpointError, match="unexpected 'params/log_std'"):
+    # The Beta head has 2A outputs where the Gaussian's has A (and a log_std).
+    with pytest.raises(ckpt.CheckpointError, match="'params/policy_head/bias' has sh"):
         ckpt.load_policy(gpath, params, norm.init(3), BETA)
+    # Stored keys that the template lacks come after the template's own keys.
+    with pytest.raises(ckpt.CheckpointError, match="unexpected 'log_std'"):
+        ckpt._match({"log_std": np.zeros(2), "w": np.ones(2)}, {"w": np.ones(2)}, "f")
     bad = tmp_path / "bad.msgpack"
     bad.write_bytes(b"\x00garbage")
     with pytest.raises(ckpt.CheckpointError, match="not a policy export"):

@@ -5,18 +5,26 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from a4wd_jax import lidar as li
 from a4wd_jax import track as tk
+from tests.test_track import WHEEL_2
 
 SCAN = jax.jit(jax.vmap(li.scan_checked, in_axes=(None, 0, 0, 0, 0)))
+PROJECT = jax.jit(jax.vmap(tk.project, in_axes=(None, 0, 0, 0)))
 
 
-def brute(trk, x, y, yaw):
-    """First crossing of each ray with ALL edge segments, float64."""
+def brute(trk, x, y, yaw, keep=None):
+    """First crossing of each ray with ALL edge segments (or those where keep), f64.
+
+    keep: optional [N] bools, per segment i -> i + 1 of both edges.
+    """
     xl, yl, xr, yr = (np.asarray(a, np.float64) for a in tk.edges(trk))
     a = np.concatenate([np.stack([xl, yl], 1), np.stack([xr, yr], 1)])
     b = np.concatenate([np.roll(a[: len(xl)], -1, 0), np.roll(a[len(xl) :], -1, 0)])
+    if keep is not None:
+        a, b = a[np.tile(keep, 2)], b[np.tile(keep, 2)]
     e, w = b - a, a - np.array([x, y])
     out = []
     for ang in yaw + li.RAY_ANGLES:
@@ -114,3 +122,102 @@ def test_off_road_entry_near_the_road():
         want = brute(trk, x[i], y[i], yaw[i])
         centre = slice(4, 13)  # rays within 45 deg of the road's normal
         np.testing.assert_allclose(dist[i, centre], want[centre], atol=0.05)
+
+
+def arc_lag(trk, s):
+    """[N] periodic arc distance [m] from s to each sample."""
+    ds = np.asarray(trk.s, np.float64) - s
+    L = float(trk.length)
+    return np.abs((ds + L / 2) % L - L / 2)
+
+
+def test_window_is_exact_in_arc_length():
+    # From the middle of a circle every ray meets the inner edge 94 m away, at the
+    # sample its direction points to: only the rays whose hit lies within `window`
+    # samples of the car's sample may see it, wherever the car sits in its chunk.
+    trk = tk.circle(100.0)
+    window, n = 40, 256
+    rng = np.random.default_rng(7)
+    i0 = rng.integers(0, trk.n, n)
+    hint = (i0 + 0.5) * float(trk.spacing)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    scan = jax.jit(
+        jax.vmap(
+            lambda *a: li.scan_checked(*a, window=window), in_axes=(None, 0, 0, 0, 0)
+        )
+    )
+    dist, ok = scan(trk, jnp.zeros(n), jnp.full(n, 100.0), jnp.asarray(yaw), hint)
+    dist, ok = np.asarray(dist), np.asarray(ok)
+    assert ok.mean() > 0.95
+    seen = 0
+    for k in range(n):
+        lag = (np.arange(trk.n) - i0[k]) % trk.n
+        keep = (lag <= window) | (lag >= trk.n - window)
+        want = brute(trk, 0.0, 100.0, yaw[k], keep)
+        np.testing.assert_allclose(dist[k][ok[k]], want[ok[k]], atol=0.05)
+        seen += np.sum(want < 300.0)
+    assert 0 < seen < 0.5 * n * 17  # some rays see the edge, most do not
+
+
+def figure_eight(radius=150.0):
+    """Along +x, 270 deg left, straight down across the start at x = 75, 270 deg right.
+
+    The passes cross at s = 75 and s = 375 + 1.5 pi R, 1007 m apart both ways round.
+    """
+    arc = 1.5 * math.pi * radius
+    pieces = [tk.Piece(225.0), tk.Piece(arc, 1 / radius), tk.Piece(2 * radius)]
+    pieces += [tk.Piece(arc, -1 / radius), tk.Piece(75.0)]
+    return tk.from_pieces(pieces, name="figure-eight")
+
+
+def _check_crossing(trk, along, lateral, seed):
+    """Poses near the crossing on both passes read only their own pass's edges."""
+    ((s_a, s_b),) = tk.crossings(trk)
+    L = float(trk.length)
+    gap = min(s_b - s_a, L - (s_b - s_a))
+    rng = np.random.default_rng(seed)
+    s0 = np.array([c + u for c in (s_a, s_b) for u in along for _ in lateral]) % L
+    d0 = np.tile(lateral, 2 * len(along))
+    h = np.asarray(tk.interp(trk, trk.heading, s0 - 0.5))
+    x = np.asarray(tk.interp(trk, trk.x, s0)) - np.sin(h) * d0
+    y = np.asarray(tk.interp(trk, trk.y, s0)) + np.cos(h) * d0
+    yaw = h + rng.normal(0.0, 0.4, s0.size)
+    s, _, _ = PROJECT(trk, x, y, s0)
+    np.testing.assert_allclose((np.asarray(s) - s0 + L / 2) % L - L / 2, 0, atol=0.5)
+    dist, ok = SCAN(trk, x, y, yaw, s)
+    dist, ok = np.asarray(dist), np.asarray(ok)
+    assert ok.all()
+    blocked = 0
+    for k in range(s0.size):
+        own = arc_lag(trk, s0[k]) < gap / 2  # the car's own pass
+        want = brute(trk, x[k], y[k], yaw[k], own)
+        np.testing.assert_allclose(dist[k], want, atol=0.05)
+        blocked += np.sum(brute(trk, x[k], y[k], yaw[k]) < want - 1.0)
+    return blocked
+
+
+def test_figure_eight_crossing_does_not_block_the_rays():
+    trk = figure_eight()
+    along = [-250.0, -120.0, -40.0, -8.0, 0.0, 6.0, 40.0]
+    blocked = _check_crossing(trk, along, [-4.5, 0.0, 3.5], seed=8)
+    assert blocked > 30  # the other pass's edges would have cut these rays short
+    # On the crossing, looking ahead along +x: the outer edge of the left turn
+    # (centre (225, 150), radius 156) at 150 + sqrt(156^2 - 150^2) m; a lidar that
+    # looked at the whole track would stop at the other pass's edge, x = 81.
+    ahead = math.sqrt(156.0**2 - 150.0**2) + 150.0
+    args = (trk, jnp.array([75.0]), jnp.zeros(1), jnp.zeros(1), jnp.array([75.0]))
+    assert abs(float(SCAN(trk, *args[1:])[0][0, 8]) - ahead) < 0.02
+    whole = jax.jit(
+        jax.vmap(lambda *a: li.scan(*a, window=trk.n // 2), in_axes=(None, 0, 0, 0, 0))
+    )
+    assert abs(float(whole(*args)[0, 8]) - 6.0) < 1e-3
+
+
+def test_wheel_2_crossing_does_not_block_the_rays():
+    if not WHEEL_2.exists():
+        pytest.skip(
+            f"TORCS's wheel-2 not installed ({WHEEL_2}; `apt-get install torcs-data`)"
+        )
+    trk = tk.load(WHEEL_2)
+    blocked = _check_crossing(trk, [-60.0, -15.0, 0.0, 10.0], [-4.0, 0.0, 4.0], seed=9)
+    assert blocked > 10

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from a4wd_jax import track as tk
+from tests.conftest import shared_file
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TORCS = SHARED / "torcs"
@@ -229,3 +230,313 @@ def test_brondehach_pit_wall_is_a_barrier_and_every_drivable_surface_grips():
         assert np.all(t[f"friction_border_{side}"][t[f"border_{side}"] > 0] > 0.5)
         assert np.all(t[f"friction_side_{side}"][t[f"side_{side}"] > 0] > 0.5)
         assert np.all(t["friction_road"] > 1.0)
+
+
+# --- Figure-eights: a net turn of 0 and a centre line that crosses itself ---------
+
+WHEEL_2 = Path("/usr/share/games/torcs/tracks/road/wheel-2/wheel-2.xml")
+
+
+def need_wheel_2() -> Path:
+    if not WHEEL_2.exists():
+        pytest.skip(
+            f"TORCS's wheel-2 not installed ({WHEEL_2}; `apt-get install torcs-data`)"
+        )
+    return WHEEL_2
+
+
+def torcs_xml(segments, width: float = 12.0, main: str = "") -> str:
+    """A minimal TORCS version-4 track XML with the given segments.
+
+    Each segment is ``("str", lg)`` or ``("lft" | "rgt", arc_deg, radius)``; ``main``
+    is extra XML inside `Main Track`.
+    """
+    body = []
+    for k, (kind, *vals) in enumerate(segments):
+        if kind == "str":
+            attrs = f'<attnum name="lg" unit="m" val="{vals[0]}"/>'
+        else:
+            attrs = (
+                f'<attnum name="arc" unit="deg" val="{vals[0]}"/>'
+                f'<attnum name="radius" unit="m" val="{vals[1]}"/>'
+            )
+        body.append(
+            f'<section name="s{k}"><attstr name="type" val="{kind}"/>{attrs}</section>'
+        )
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>\n<params name="test" type="param">'
+        '<section name="Header"><attstr name="name" val="synthetic"/>'
+        '<attnum name="version" val="4"/></section><section name="Main Track">'
+        f'<attnum name="width" unit="m" val="{width}"/>'
+        '<attnum name="profil steps length" unit="m" val="4.0"/>'
+        f'{main}<section name="Track Segments">{"".join(body)}</section>'
+        "</section></params>\n"
+    )
+
+
+# A straight along +x, a 270 deg left turn, a straight down through the first one at
+# x = 75 (R < 225 < 2 R makes it cross), a 270 deg right turn and back to the start.
+R8 = 150.0
+FIGURE_EIGHT = [
+    ("str", 225.0),
+    ("lft", 270.0, R8),
+    ("str", 2 * R8),
+    ("rgt", 270.0, R8),
+    ("str", 75.0),
+]
+LENGTH_8 = 600.0 + 3.0 * math.pi * R8
+CROSS_8 = (75.0, 225.0 + 1.5 * math.pi * R8 + R8)  # [m] s of the two passes
+
+
+def test_figure_eight_xml_loads_and_its_crossing_is_found(tmp_path):
+    path = tmp_path / "eight.xml"
+    path.write_text(torcs_xml(FIGURE_EIGHT))
+    b = tk.read_torcs(path)
+    assert b.length == pytest.approx(LENGTH_8, rel=1e-9)
+    assert b.total_turn == pytest.approx(0.0, abs=1e-9)
+    assert b.closure_distance < 1e-6
+    assert tk.check_closed(b, str(path)) == 0
+    trk = tk.load(path)
+    assert heading_turn(trk) == pytest.approx(0.0, abs=1e-4)
+    assert trk.n == round(LENGTH_8)
+    np.testing.assert_allclose(tk.crossings(trk), [CROSS_8], atol=1e-2)
+    # The same loop from Pieces samples to the same centre line.
+    arc = 1.5 * math.pi * R8
+    pieces = [tk.Piece(225.0), tk.Piece(arc, 1 / R8), tk.Piece(2 * R8)]
+    pieces += [tk.Piece(arc, -1 / R8), tk.Piece(75.0)]
+    ref = tk.from_pieces(pieces)
+    np.testing.assert_allclose(np.asarray(trk.x), np.asarray(ref.x), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(trk.y), np.asarray(ref.y), atol=1e-3)
+    # Ordinary circuits have no crossing and wind once.
+    assert tk.crossings(tk.stadium(200.0, 40.0)).shape == (0, 2)
+    two = tmp_path / "twice.xml"
+    two.write_text(torcs_xml([("lft", 720.0, 50.0)]))
+    assert tk.check_closed(tk.read_torcs(two), "twice") == 2
+
+
+@pytest.mark.parametrize(
+    "segments, why",
+    [
+        (FIGURE_EIGHT[:-1] + [("str", 60.0)], "gap 15.00 m"),  # ends 15 m short
+        (FIGURE_EIGHT[:3] + [("rgt", 260.0, R8), ("str", 75.0)], "net turn 10.00"),
+        ([("lft", 350.0, 50.0)], "net turn 350.00"),
+    ],
+)
+def test_a_loop_that_does_not_close_is_refused(tmp_path, segments, why):
+    path = tmp_path / "open.xml"
+    path.write_text(torcs_xml(segments))
+    with pytest.raises(tk.TrackError, match=f"open.xml: the loop does not cl.*{why}"):
+        tk.load_torcs(path)
+
+
+def test_wheel_2_the_torcs_figure_eight():
+    path = need_wheel_2()
+    b = tk.read_torcs(path)
+    # TORCS's trackgen (1.3.7) -z: length 6205.462891 m, end off by (-0.242, -0.095) m.
+    assert b.length == pytest.approx(6205.462891, rel=1e-6)
+    assert b.n_segments == 59 and len(b.pieces) == 1200
+    assert b.closure_distance == pytest.approx(0.26, abs=0.01)
+    assert abs(b.total_turn) < 1e-6 and tk.check_closed(b, str(path)) == 0
+    trk = tk.load(path)
+    assert trk.n == 6205 and abs(heading_turn(trk)) < 1e-4
+    np.testing.assert_allclose(tk.crossings(trk), [[2383.1, 4947.6]], atol=0.5)
+
+
+def _project_at_crossing(trk, s_a, s_b, offsets):
+    """Project points around the crossing with hints on either pass."""
+    xc = float(tk.interp(trk, trk.x, s_a))
+    yc = float(tk.interp(trk, trk.y, s_a))
+    x, y = xc + offsets[:, 0], yc + offsets[:, 1]
+    m = len(x)
+    s_on_a, d_a, _ = PROJ(trk, x, y, np.full(m, s_a) + np.linspace(-4, 4, m))
+    s_on_b, d_b, _ = PROJ(trk, x, y, np.full(m, s_b) + np.linspace(4, -4, m))
+    return np.asarray(s_on_a), np.asarray(d_a), np.asarray(s_on_b), np.asarray(d_b)
+
+
+def test_project_keeps_to_the_pass_of_its_hint_at_a_crossing(tmp_path):
+    path = tmp_path / "eight.xml"
+    path.write_text(torcs_xml(FIGURE_EIGHT))
+    trk = tk.load(path)
+    s_a, s_b = CROSS_8
+    rng = np.random.default_rng(5)
+    off = rng.uniform(-5.0, 5.0, (64, 2))  # inside both roads (half width 6 m)
+    sa, da, sb, db = _project_at_crossing(trk, s_a, s_b, off)
+    # Pass A runs along +x, pass B along -y (its left is +x).
+    np.testing.assert_allclose(sa, s_a + off[:, 0], atol=1e-2)
+    np.testing.assert_allclose(da, off[:, 1], atol=1e-2)
+    np.testing.assert_allclose(sb, s_b - off[:, 1], atol=1e-2)
+    np.testing.assert_allclose(db, off[:, 0], atol=1e-2)
+
+
+def test_project_keeps_to_the_pass_of_its_hint_on_wheel_2():
+    trk = tk.load(need_wheel_2())
+    ((s_a, s_b),) = tk.crossings(trk)
+    off = np.random.default_rng(6).uniform(-4.0, 4.0, (64, 2))
+    sa, da, sb, db = _project_at_crossing(trk, s_a, s_b, off)
+    assert np.abs(sa - s_a).max() < 10.0 and np.abs(sb - s_b).max() < 10.0
+    assert np.abs(da).max() < 6.0 and np.abs(db).max() < 6.0
+
+
+# --- Malformed inputs: one TrackError each, naming the file and the problem --------
+
+
+def _first_after(text: str, anchor: str, old: str, new: str) -> str:
+    i = text.index(anchor)
+    j = text.index(old, i)
+    return text[:j] + new + text[j + len(old) :]
+
+
+SEGS = '<section name="Track Segments">'
+RADIUS = '<attnum name="radius" unit="m" val="306.0" />'
+XML_CORRUPTIONS = {
+    "truncated": (lambda t: t[: len(t) // 2], "malformed or truncated XML"),
+    "invalid": (lambda t: t.replace("</section>", "</sectoin>", 1), "malformed"),
+    "zero radius": (
+        lambda t: t.replace(RADIUS, RADIUS.replace("306.0", "0.0")),
+        "segment .* needs positive radius .*radius 0 m",
+    ),
+    "negative radius": (
+        lambda t: t.replace(RADIUS, RADIUS.replace("306.0", "-306.0")),
+        "positive radius .*radius -306 m",
+    ),
+    "unknown type": (
+        lambda t: _first_after(t, SEGS, 'val="rgt"', 'val="zig"'),
+        "unknown type 'zig'",
+    ),
+    "negative road width": (
+        lambda t: _first_after(t, '<section name="Main Track">', "13.0", "-13.0"),
+        "non-positive road width -13 m",
+    ),
+    "negative side width": (
+        lambda t: _first_after(t, SEGS, 'val="4.0"', 'val="-4.0"'),
+        "segment 'end line': negative left side or border width",
+    ),
+    "negative border width": (
+        lambda t: _first_after(t, SEGS, 'val="1.0"', 'val="-1.0"'),
+        "negative left side or border width .*border -1 m",
+    ),
+    "not a number": (
+        lambda t: t.replace(RADIUS, RADIUS.replace("306.0", "abc")),
+        "radius = 'abc' is no number",
+    ),
+    "not finite": (
+        lambda t: t.replace(RADIUS, RADIUS.replace("306.0", "inf")),
+        "radius = 'inf' is not finite",
+    ),
+    "unknown unit": (
+        lambda t: t.replace(RADIUS, RADIUS.replace('"m"', '"furlong"')),
+        "unknown unit 'furlong'",
+    ),
+    "empty": (lambda t: "", "empty file"),
+    "blank": (lambda t: "\n  \n", "empty file"),
+}
+
+
+def _assert_one_line(err, path):
+    msg = str(err.value)
+    assert "\n" not in msg and str(path) in msg, msg
+
+
+@pytest.mark.parametrize("case", sorted(XML_CORRUPTIONS))
+def test_malformed_torcs_xml(tmp_path, case):
+    corrupt, why = XML_CORRUPTIONS[case]
+    text = shared_file("torcs", "brondehach.xml").read_text()
+    path = tmp_path / "bad.xml"
+    path.write_text(corrupt(text))
+    assert path.read_text() != text
+    with pytest.raises(tk.TrackError, match=f"bad.xml: .*{why}") as err:
+        tk.load(path)
+    _assert_one_line(err, path)
+
+
+@pytest.mark.parametrize(
+    "xml, why",
+    [
+        (torcs_xml([]), "no segments in 'Main Track/Track Segments'"),
+        (torcs_xml([("str", 100.0)]).replace('"Main Track"', '"Main"'), "no 'Main"),
+        (
+            torcs_xml([("str", 100.0)]).replace('name="type"', 'name="kind"'),
+            "no segments with a 'type'",
+        ),
+        (torcs_xml([("str", -5.0)]), "segment 's0': non-positive length -5 m"),
+    ],
+    ids=["no segments", "no main track", "no types", "negative length"],
+)
+def test_torcs_xml_without_usable_segments(tmp_path, xml, why):
+    path = tmp_path / "bare.xml"
+    path.write_text(xml)
+    with pytest.raises(tk.TrackError, match=f"bare.xml: {why}") as err:
+        tk.read_torcs(path)
+    _assert_one_line(err, path)
+
+
+def _csv_rows(lines, k):
+    return lines[:1] + lines[1 : k + 1]
+
+
+CSV_CORRUPTIONS = {
+    "NaN": (lambda ls: ls[:5] + ["nan,1.0,5.0,5.0"] + ls[6:], "NaN or missing"),
+    "text": (lambda ls: ls[:5] + ["a,b,c,d"] + ls[6:], "NaN or missing"),
+    "3 points": (lambda ls: _csv_rows(ls, 3), "3 points, need at least 5"),
+    "3 columns": (
+        lambda ls: [ln.rsplit(",", 1)[0] for ln in ls],
+        "3 columns, want 4",
+    ),
+    "5 columns": (lambda ls: [ln + ",1.0" for ln in ls], "5 columns, want 4"),
+    "ragged": (
+        lambda ls: ls[:5] + [ls[5].rsplit(",", 1)[0]] + ls[6:],
+        "cannot read as a TUMFTM CSV .*got 3 columns instead of 4",
+    ),
+    "comments only": (lambda ls: ls[:1], "no data rows"),
+    "empty": (lambda ls: [], "empty file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CSV_CORRUPTIONS))
+def test_malformed_tumftm_csv(tmp_path, case):
+    corrupt, why = CSV_CORRUPTIONS[case]
+    lines = shared_file("tumftm", "BrandsHatch.csv").read_text().splitlines()
+    path = tmp_path / "bad.csv"
+    rows = corrupt(lines)
+    path.write_text("\n".join(rows) + "\n" if rows else "")
+    with pytest.raises(tk.TrackError, match=f"bad.csv: {why}") as err:
+        tk.load(path)
+    _assert_one_line(err, path)
+
+
+@pytest.mark.parametrize(
+    "loader, name, why",
+    [
+        (tk.read_torcs, "gone.xml", "gone.xml: no such file"),
+        (tk.load_torcs, "gone.xml", "gone.xml: no such file"),
+        (tk.load_tumftm, "gone.csv", "gone.csv: no such file"),
+        (tk.load, "gone.csv", "gone.csv: neither a shipped track .* nor a file"),
+    ],
+)
+def test_missing_file(tmp_path, loader, name, why):
+    with pytest.raises(tk.TrackError, match=why) as err:
+        loader(tmp_path / name)
+    _assert_one_line(err, tmp_path / name)
+
+
+def test_read_torcs_steps_are_callable_alone(tmp_path):
+    # The loader's named steps, on the figure-eight's first turn.
+    path = tmp_path / "eight.xml"
+    path.write_text(torcs_xml(FIGURE_EIGHT))
+    top = tk.parse_torcs_xml(path)
+    main, segs = tk.torcs_sections(top, "eight")
+    assert list(segs.children) == ["s0", "s1", "s2", "s3", "s4"]
+    turn = segs.children["s1"]
+    length, r0, r1, arc = tk.torcs_segment_shape(turn, "lft", "s1", "eight")
+    assert (r0, r1) == (R8, R8) and arc == pytest.approx(1.5 * math.pi)
+    steps = tk.torcs_segment_steps(turn, length, 4.0, "s1", "eight")
+    assert steps == int(length / 4.0) + 1
+    sub_len, arcs = tk.torcs_sub_segments("lft", length, r0, r1, arc, steps)
+    assert sub_len * steps == pytest.approx(length) and sum(arcs) == pytest.approx(arc)
+    side = tk.torcs_side_defaults(main, "Left", "eight")
+    assert side == tk.TorcsSide()
+    nxt, w0, w1 = tk.torcs_segment_side(side, turn, "Left", "s1", "eight")
+    assert nxt == side and (w0, w1) == (0.0, 0.0)
+    sides = {sd: (side, 0.0, 0.0) for sd in ("Left", "Right")}
+    pieces = tk.torcs_segment_pieces(sub_len, arcs, 6.0, sides, (1.1, 0.01), {})
+    assert len(pieces) == steps and pieces[0].curvature == pytest.approx(1 / R8)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import dataclasses
 import os
 import subprocess
 import sys
@@ -113,8 +112,9 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(oval, tmp_path):
 
     with pytest.raises(train.TrainingError, match="iteration 3"):
         train.train(config, tmp_path, progress=False, trainer=Poisoned(config))
-    meta = (tmp_path / "checkpoint.json").read_text()
-    assert '"iteration": 2' in meta
+    from a4wd_jax import checkpoint as ckpt
+
+    assert ckpt.checkpoint_meta(tmp_path)["iteration"] == 2
 
 
 _DEVICE_SCRIPT = """
@@ -154,51 +154,5 @@ def test_two_devices_match_one(oval, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
-def _cli(*args, cwd=REPO):
-    return subprocess.run(
-        [sys.executable, "-m", "a4wd_jax.train", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-    )
-
-
-def test_cli_help_and_errors(tmp_path):
-    assert _cli("--help").returncode == 0
-    for args, message in (
-        (("--envs", "0"), "num_envs"),
-        (("--track", str(tmp_path / "nowhere.xml")), "nowhere.xml"),
-        (("--preset", "huge"), "unknown preset"),
-        (("--resume", str(tmp_path)), "config.json"),
-    ):
-        res = _cli(*args, "--out", str(tmp_path / "run"))
-        assert res.returncode == 2, (args, res.stderr[-1000:])
-        lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
-        assert len(lines) == 1 and message in lines[0], res.stderr[-1000:]
-        assert "Traceback" not in res.stderr
-
-
-@pytest.mark.slow
-def test_cli_tiny_run_writes_its_run_directory(oval, tmp_path):
-    run = tmp_path / "run"
-    res = _cli(
-        "--preset",
-        "tiny",
-        "--track",
-        oval,
-        "--out",
-        str(run),
-        "--no-progress",
-        "--total-steps",
-        "256",
-        "--set",
-        "finish_distance=300",
-        "--set",
-        "time_limit=20",
-    )
-    assert res.returncode == 0, res.stderr[-2000:]
-    for name in ("config.json", "metrics.csv", "checkpoint.npz", "checkpoint.json"):
-        assert (run / name).exists(), name
-    assert len(_rows(run)) == 2
-    saved = cfg.TrainConfig.from_json((run / "config.json").read_text())
-    assert saved == dataclasses.replace(saved, total_steps=256, track=oval)
+# The command line, the run directory, malformed inputs and crashes:
+# tests/test_robustness.py.

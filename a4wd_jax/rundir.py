@@ -1,0 +1,303 @@
+"""The run directory: one owner for what a training run writes where.
+
+A run directory holds
+
+* ``config.json``: the run's current :class:`a4wd_jax.config.TrainConfig`;
+* ``run.json``: how the run came about: the command line, the git revision, the
+  package versions, the host, and a **history** of the changes made on resume (which
+  field, old and new value, from which iteration), so the config never misstates
+  what earlier iterations ran with;
+* ``metrics.csv``, ``tb/``, ``evals/`` (the logs), ``checkpoint.msgpack`` and the
+  policy exports (:mod:`a4wd_jax.checkpoint`).
+
+:class:`RunDir` creates it (refusing a non-empty folder unless asked to overwrite a
+previous run), reopens it for ``--resume`` (applying the fields that may change and
+rejecting the rest), and trims the logs back to the checkpoint a resumed run
+continues from. Only process 0 writes (several hosts).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import jax
+
+from a4wd_jax.config import TrainConfig
+
+CONFIG = "config.json"
+RUN = "run.json"
+METRICS = "metrics.csv"
+EVALS = "evals"
+SUMMARY = "evals/summary.jsonl"
+TB = "tb"
+# What a run writes at its top level (an --overwrite removes only these).
+OWNED = frozenset(
+    {
+        CONFIG,
+        RUN,
+        METRICS,
+        EVALS,
+        TB,
+        "evaluation",
+        "analysis",
+        "checkpoint.msgpack",
+        "checkpoint.npz",
+        "checkpoint.json",
+        "policy.msgpack",
+        "best_policy.msgpack",
+        "best_policy.checkpoint.msgpack",
+    }
+)
+# Fields a resumed run may change: they steer the host loop, not the computation.
+RESUMABLE = ("total_steps", "eval_every", "checkpoint_every")
+PACKAGES = ("a4wd_jax", "jax", "jaxlib", "flax", "optax", "brax", "numpy")
+
+
+class RunDirError(ValueError):
+    """The folder cannot hold (or continue) this run; the message says why."""
+
+
+def _json(data) -> str:
+    from a4wd_jax.analysis import json_safe
+
+    return json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n"
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def git_revision() -> str | None:
+    """The package checkout's commit (``+dirty`` with local changes), or None."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True
+        )
+        if rev.returncode:
+            return None
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+        )
+        return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except OSError:
+        return None
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def provenance(command: list[str] | None) -> dict:
+    """Where and how: time, command line, git revision, versions, host, devices."""
+    return {
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": list(sys.argv if command is None else command),
+        "git": git_revision(),
+        "versions": versions(),
+        "host": platform.node(),
+        "devices": [str(d) for d in jax.devices()],
+    }
+
+
+def config_changes(old: TrainConfig, new: TrainConfig) -> dict:
+    """{field: [old, new]} of the fields that differ."""
+    a, b = dataclasses.asdict(old), dataclasses.asdict(new)
+    return {k: [a[k], b[k]] for k in a if a[k] != b[k]}
+
+
+def check_resumable(old: TrainConfig, new: TrainConfig) -> dict:
+    """The changes from ``old`` to ``new``; RunDirError if one may not change."""
+    changes = config_changes(old, new)
+    fixed = sorted(set(changes) - set(RESUMABLE))
+    if fixed:
+        name = fixed[0]
+        raise RunDirError(
+            f"{name} cannot change on resume (the run was trained with "
+            f"{name}={changes[name][0]!r}); only {', '.join(RESUMABLE)} can: start a "
+            "new run for the other fields"
+        )
+    return changes
+
+
+class RunDir:
+    """A run's folder (see the module docstring)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.writer = jax.process_index() == 0
+
+    def __truediv__(self, name: str) -> Path:
+        return self.path / name
+
+    # ---------------------------------------------------------------- a new run
+
+    def create(
+        self,
+        config: TrainConfig,
+        command: list[str] | None = None,
+        overwrite: bool = False,
+    ) -> RunDir:
+        """Start a new run here: refuse a folder in use, write config and run.json.
+
+        Args:
+          overwrite: remove an earlier run's files first (only the files a run
+            writes, :data:`OWNED`; a folder with anything else is refused).
+        """
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"{self.path} is a file, not a run directory")
+        present = sorted(p.name for p in self.path.iterdir()) if self.exists() else []
+        if present and not overwrite:
+            hint = (
+                f"continue it with --resume {self.path}, or "
+                if self.has_checkpoint()
+                else ""
+            )
+            raise RunDirError(
+                f"{self.path} is not empty ({', '.join(present[:5])}"
+                f"{', ...' if len(present) > 5 else ''}): {hint}choose another --out "
+                "or pass --overwrite"
+            )
+        foreign = [name for name in present if name not in OWNED]
+        if foreign:
+            raise RunDirError(
+                f"--overwrite {self.path}: it holds files that are not a run's "
+                f"({', '.join(foreign[:5])}); remove them yourself"
+            )
+        if self.writer:
+            for name in present:
+                target = self.path / name
+                if target.is_dir():
+                    shutil.rmtree(target)
+                else:
+                    target.unlink()
+            (self.path / EVALS).mkdir(parents=True, exist_ok=True)
+            _write_text_atomic(self / CONFIG, config.to_json())
+            record = {"created": provenance(command), "history": []}
+            _write_text_atomic(self / RUN, _json(record))
+        return self
+
+    def exists(self) -> bool:
+        return self.path.is_dir()
+
+    def has_checkpoint(self) -> bool:
+        from a4wd_jax import checkpoint as ckpt
+
+        return any((self.path / n).exists() for n in (ckpt.CHECKPOINT, ckpt.LEGACY[0]))
+
+    # ---------------------------------------------------------------- resuming
+
+    def config(self) -> TrainConfig:
+        """The saved config; RunDirError if there is none or it is not valid."""
+        path = self / CONFIG
+        if not path.exists():
+            raise RunDirError(f"{self.path} is not a run directory (no {CONFIG})")
+        try:
+            return TrainConfig.from_json(path.read_text())
+        except (ValueError, TypeError) as e:
+            raise RunDirError(f"{path}: {e}") from None
+
+    def record_resume(
+        self,
+        new: TrainConfig,
+        iteration: int,
+        env_steps: int,
+        command: list[str] | None = None,
+    ) -> dict:
+        """Check and record a resume at ``iteration`` with config ``new``.
+
+        Returns:
+          The changes applied ({field: [old, new]}).
+        Raises:
+          RunDirError: a field that cannot change on resume differs.
+        """
+        changes = check_resumable(self.config(), new)
+        if self.writer:
+            record = self.record()
+            entry = provenance(command)
+            entry.update(iteration=iteration, env_steps=env_steps, changes=changes)
+            record.setdefault("history", []).append(entry)
+            _write_text_atomic(self / RUN, _json(record))
+            if changes:
+                _write_text_atomic(self / CONFIG, new.to_json())
+        return changes
+
+    def record(self) -> dict:
+        """run.json (an empty record for runs written before it existed)."""
+        path = self / RUN
+        if not path.exists():
+            return {"created": None, "history": []}
+        try:
+            return json.loads(path.read_text())
+        except ValueError as e:
+            raise RunDirError(f"{path}: not valid JSON ({e})") from None
+
+    def trim(self, iteration: int, env_steps: int) -> None:
+        """Drop what was logged after the checkpoint (iteration, env steps).
+
+        The metrics rows after ``iteration`` (and a row a crash cut short), the
+        evaluation summaries and telemetry after ``env_steps``: the resumed run then
+        reads as one uninterrupted run. (TensorBoard events: :class:`MetricsLog`
+        purges them.)
+        """
+        if not self.writer:
+            return
+        self._trim_metrics(iteration)
+        summary = self / SUMMARY
+        if summary.exists():
+            kept = []
+            for line in summary.read_text().splitlines():
+                try:
+                    if line.strip() and json.loads(line)["env_steps"] <= env_steps:
+                        kept.append(line)
+                except (ValueError, KeyError):  # a line a crash cut short
+                    continue
+            _write_text_atomic(summary, "".join(f"{line}\n" for line in kept))
+        for lap in (self / EVALS).glob("step_*.npz"):
+            digits = lap.stem[len("step_") :]
+            if digits.isdigit() and int(digits) > env_steps:
+                lap.unlink()
+
+    def _trim_metrics(self, iteration: int) -> None:
+        path = self / METRICS
+        if not path.exists():
+            return
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            fields = reader.fieldnames
+            rows = [r for r in reader if _complete(r)]
+        if not fields:
+            return
+        rows = [r for r in rows if int(r["iteration"]) <= iteration]
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+
+
+def _complete(row: dict) -> bool:
+    """A CSV row that was written whole (a crash can cut the last line short)."""
+    return None not in row.values() and str(row.get("iteration", "")).isdigit()

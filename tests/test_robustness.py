@@ -1,0 +1,395 @@
+"""Runs that never lie and never break: the run directory, resume flags, checkpoints
+keyed by name, malformed inputs, crashes (real subprocesses) and reproducibility."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from a4wd_jax import checkpoint as ckpt
+from a4wd_jax import config as cfg
+from a4wd_jax import evaluate, rundir, train
+from a4wd_jax import track as trk
+
+REPO = Path(__file__).resolve().parents[1]
+VOLATILE = {"wall_time", "env_steps_per_s"}  # the only columns that may differ
+
+
+@pytest.fixture(scope="module")
+def oval(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("tracks") / "oval"
+    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
+    return str(path.with_suffix(".npz"))
+
+
+def tiny_args(oval: str, out: Path, total: int = 256) -> list[str]:
+    return [
+        "--preset",
+        "tiny",
+        "--track",
+        oval,
+        "--out",
+        str(out),
+        "--no-progress",
+        "--total-steps",
+        str(total),
+        "--set",
+        "finish_distance=300",
+        "--set",
+        "time_limit=20",
+    ]
+
+
+def tiny_config(oval: str, **changes) -> cfg.TrainConfig:
+    return cfg.preset(
+        "tiny", track=oval, finish_distance=300.0, time_limit=20.0, **changes
+    )
+
+
+@pytest.fixture(scope="module")
+def finished_run(oval, tmp_path_factory) -> Path:
+    """A 2-iteration tiny run made with the command line (in this process)."""
+    run = tmp_path_factory.mktemp("finished") / "run"
+    assert train.main(tiny_args(oval, run)) == 0
+    return run
+
+
+def rows(run: Path) -> list[dict]:
+    with open(run / "metrics.csv", newline="") as f:
+        return [
+            {k: v for k, v in r.items() if k not in VOLATILE} for r in csv.DictReader(f)
+        ]
+
+
+def error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------------
+# The run directory
+
+
+def test_run_directory_records_provenance(finished_run, oval):
+    record = json.loads((finished_run / rundir.RUN).read_text())
+    created = record["created"]
+    assert created["command"][-len(tiny_args(oval, finished_run)) :] == tiny_args(
+        oval, finished_run
+    )
+    assert created["versions"]["jax"] == jax.__version__
+    assert created["git"] is None or len(created["git"].split("+")[0]) == 40
+    assert record["history"] == []
+    saved = cfg.TrainConfig.from_json((finished_run / "config.json").read_text())
+    assert saved == tiny_config(oval, total_steps=256)
+    names = {p.name for p in finished_run.iterdir()}
+    assert {"config.json", "run.json", "metrics.csv", ckpt.CHECKPOINT} <= names
+    assert not {n for n in names if n.endswith(".tmp")}
+
+
+def test_a_new_run_refuses_a_used_folder_and_overwrite_spares_foreign_files(tmp_path):
+    config = cfg.preset("tiny")
+    run = rundir.RunDir(tmp_path / "run").create(config, ["x"])
+    (run / "metrics.csv").write_text("iteration\n1\n")
+    with pytest.raises(rundir.RunDirError, match="not empty .*--overwrite"):
+        rundir.RunDir(run.path).create(config)
+    rundir.RunDir(run.path).create(config, overwrite=True)
+    assert not (run / "metrics.csv").exists() and (run / "config.json").exists()
+    (run / "my_notes.txt").write_text("keep me")
+    with pytest.raises(rundir.RunDirError, match="my_notes.txt"):
+        rundir.RunDir(run.path).create(config, overwrite=True)
+    assert (run / "my_notes.txt").read_text() == "keep me"
+
+
+def test_trim_drops_what_came_after_the_checkpoint(tmp_path):
+    run = rundir.RunDir(tmp_path).create(cfg.preset("tiny"))
+    (run / "metrics.csv").write_text("iteration,env_steps,x\n1,128,0.5\n2,256,0.6\n3,3")
+    lines = [{"env_steps": 128}, {"env_steps": 256}]
+    text = "".join(json.dumps(x) + "\n" for x in lines) + '{"env_st'
+    (run / rundir.SUMMARY).write_text(text)
+    for steps in (128, 256):
+        (run / rundir.EVALS / f"step_{steps:012d}.npz").write_bytes(b"")
+    run.trim(iteration=1, env_steps=128)
+    assert (run / "metrics.csv").read_text().splitlines() == [
+        "iteration,env_steps,x",
+        "1,128,0.5",
+    ]
+    assert (run / rundir.SUMMARY).read_text() == '{"env_steps": 128}\n'
+    assert [p.name for p in (run / rundir.EVALS).glob("*.npz")] == [
+        "step_000000000128.npz"
+    ]
+
+
+def test_resume_applies_what_may_change_and_records_it(finished_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    assert train.main(["--resume", str(run), "--envs", "16"]) == 2
+    assert "num_envs cannot change on resume" in error_line(capsys)
+    for flag in (["--out", str(tmp_path)], ["--preset", "cpu"]):
+        assert train.main(["--resume", str(run), *flag]) == 2
+        assert f"{flag[0]} cannot be used with --resume" in error_line(capsys)
+    args = ["--resume", str(run), "--no-progress", "--total-steps", "512"]
+    assert train.main([*args, "--set", "eval_every=128"]) == 0
+    config = cfg.TrainConfig.from_json((run / "config.json").read_text())
+    assert (config.total_steps, config.eval_every) == (512, 128)
+    (entry,) = json.loads((run / rundir.RUN).read_text())["history"]
+    assert entry["iteration"] == 2 and entry["env_steps"] == 256
+    assert entry["changes"] == {"total_steps": [256, 512], "eval_every": [512, 128]}
+    # A plain resume keeps the new total (it is in config.json): nothing to do.
+    assert train.main(["--resume", str(run), "--no-progress"]) == 0
+    assert len(rows(run)) == 4
+    assert ckpt.checkpoint_meta(run)["env_steps"] == 512
+
+
+def test_checkpoint_is_keyed_by_name_without_derived_outputs(finished_run):
+    state, meta = ckpt.read_checkpoint(finished_run / ckpt.CHECKPOINT)
+    assert meta["iteration"] == 2 and meta["env_steps"] == 256
+    # No evaluation yet (the tiny preset evaluates every 512 steps): NaN as null.
+    assert meta["last_evaluation"]["env_steps"] is None
+    assert meta["last_evaluation"]["lap_time_exploited"] is None
+    assert "params/params/trunk_0/kernel" in state
+    assert "env_state/info/rng" in state and "obs_stats/count" in state
+    assert not [k for k in state if ckpt.is_derived(k)]
+    assert not [k for k in state if "telemetry" in k or "final_obs" in k]
+
+
+# ------------------------------------------------------------------------------------
+# Malformed inputs: one line naming the problem, exit status 2, no traceback
+
+
+def _bad_xml(tmp_path: Path) -> str:
+    path = tmp_path / "broken.xml"
+    path.write_text('<?xml version="1.0"?>\n<params name="track"><section name="Ma')
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--envs", "0"], "num_envs"),
+        (["--preset", "huge"], "unknown preset 'huge'"),
+        (["--track", "{tmp}/nowhere.xml"], "nowhere.xml"),
+        (["--track", "{bad_xml}"], "broken.xml"),
+        (["--set", "no_such_field=1"], "unknown config field(s): no_such_field"),
+        (["--set", "gamma=2"], "gamma must be in (0, 1]"),
+        (["--set", "gamma"], "--set expects FIELD=VALUE"),
+        (["--set", "num_envs=many"], "num_envs must be an integer, got 'many'"),
+        (["--resume", "{tmp}"], "no config.json"),
+    ],
+    ids=lambda x: x if isinstance(x, str) else " ".join(x)[:30],
+)
+def test_bad_command_lines_are_one_line_errors(tmp_path, capsys, args, message):
+    args = [
+        a.format(tmp=tmp_path, bad_xml=_bad_xml(tmp_path) if "bad_xml" in a else "")
+        for a in args
+    ]
+    out = ["--out", str(tmp_path / "run")] if "--resume" not in args else []
+    assert train.main([*args, *out]) == 2
+    assert message in error_line(capsys)
+    assert not (tmp_path / "run").exists()  # nothing written for a refused run
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [(["--envs", "abc"], "invalid int value: 'abc'"), (["--car", "bus"], "'bus'")],
+)
+def test_bad_flag_values_are_argparse_errors(capsys, args, message):
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(args)
+    assert exit_info.value.code == 2
+    assert message in error_line(capsys)
+
+
+def _spoil(finished_run: Path, tmp_path: Path, how: str) -> Path:
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    config = json.loads((run / "config.json").read_text())
+    if how == "unknown key":
+        config["warp_speed"] = 9
+    elif how == "wider network":  # as if the code's network had changed
+        config["trunk"] = [32, 64]
+    elif how == "corrupt checkpoint":
+        data = (run / ckpt.CHECKPOINT).read_bytes()
+        (run / ckpt.CHECKPOINT).write_bytes(data[: len(data) // 3])
+    elif how == "corrupt policy":
+        (run / train.BEST_POLICY).write_bytes(b"\x93not msgpack at all")
+        (run / train.LATEST_POLICY).write_bytes(b"")
+    (run / "config.json").write_text(json.dumps(config))
+    return run
+
+
+@pytest.mark.parametrize(
+    "how, message",
+    [
+        ("unknown key", "unknown config field(s): ['warp_speed']"),
+        # The first key in the state's order: the policy head after the wider layer.
+        ("wider network", "'params/params/policy_head/kernel' has shape [32, 5], "),
+        ("corrupt checkpoint", "not a checkpoint"),
+    ],
+)
+def test_bad_runs_are_refused_on_resume(finished_run, tmp_path, capsys, how, message):
+    run = _spoil(finished_run, tmp_path, how)
+    before = sorted((p.name, p.stat().st_size) for p in run.iterdir())
+    assert train.main(["--resume", str(run), "--total-steps", "512"]) == 2
+    assert message in error_line(capsys)
+    assert sorted((p.name, p.stat().st_size) for p in run.iterdir()) == before
+
+
+@pytest.mark.parametrize(
+    "how, message",
+    [
+        ("wider network", "'params/policy_head/kernel' has shape [32, 5], expected "),
+        ("corrupt policy", "not a policy export"),
+    ],
+)
+def test_bad_runs_are_refused_by_evaluate(finished_run, tmp_path, capsys, how, message):
+    run = _spoil(finished_run, tmp_path, how)
+    assert evaluate.main([str(run), "--out", str(tmp_path / "eval")]) == 2
+    assert message in error_line(capsys)
+
+
+def test_cli_exit_status_in_a_subprocess(tmp_path):
+    """The real entry point: --help works, an error is exit status 2, no traceback."""
+    cmd = [sys.executable, "-m", "a4wd_jax.train"]
+    assert subprocess.run([*cmd, "--help"], capture_output=True).returncode == 0
+    res = subprocess.run(
+        [*cmd, "--resume", str(tmp_path)], capture_output=True, text=True, cwd=REPO
+    )
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("error: ")
+
+
+# ------------------------------------------------------------------------------------
+# Reproducibility and crashes
+
+
+def test_the_same_seed_and_config_give_identical_runs(oval, finished_run, tmp_path):
+    """A second run (its own trainer) of the command-line run's config."""
+    config = tiny_config(oval, total_steps=256)
+    train.train(
+        config, tmp_path / "again", progress=False, trainer=train.Trainer(config)
+    )
+    assert rows(tmp_path / "again") == rows(finished_run)
+    a, _ = ckpt.read_checkpoint(finished_run / ckpt.CHECKPOINT)
+    b, _ = ckpt.read_checkpoint(tmp_path / "again" / ckpt.CHECKPOINT)
+    assert sorted(a) == sorted(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+# A training process whose second checkpoint write is cut off half-way by SIGKILL.
+_TORN_WRITE = """
+import os, signal, sys
+from a4wd_jax import checkpoint as ckpt, train
+write, calls = ckpt._write_atomic, []
+def torn(path, data):
+    if path.name == ckpt.CHECKPOINT:
+        calls.append(path)
+        if len(calls) == 2:
+            with open(path.with_name(path.name + ".tmp"), "wb") as f:
+                f.write(data[: len(data) // 2])
+            os.kill(os.getpid(), signal.SIGKILL)
+    write(path, data)
+ckpt._write_atomic = torn
+sys.exit(train.main(sys.argv[1:]))
+"""
+
+
+def _train_process(args, script=None):
+    code = ["-c", script] if script else ["-m", "a4wd_jax.train"]
+    return subprocess.Popen(
+        [sys.executable, *code, *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _checkpointed_iteration(run: Path) -> int:
+    meta = ckpt.checkpoint_meta(run) if run.exists() else None
+    return -1 if meta is None else int(meta["iteration"])
+
+
+def _wait_for_checkpoint_after(proc, run: Path, iteration: int, timeout=240.0):
+    t0 = time.time()
+    while _checkpointed_iteration(run) <= iteration:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.time() - t0 < timeout, "no checkpoint written"
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
+    """SIGKILL at random moments, a SIGKILL in the middle of a checkpoint write and a
+    SIGINT, each followed by --resume: the run ends exactly as one that was never
+    interrupted (every metric row and every array of the final checkpoint)."""
+    total = 128 * 120
+    sets = ["--set", "checkpoint_every=3", "--set", "eval_every=1280"]
+    run = tmp_path / "run"
+    resume = ["--resume", str(run), "--no-progress"]
+    rng = np.random.default_rng(0)
+
+    # Start, then SIGKILL at a random moment after the first checkpoint.
+    proc = _train_process([*tiny_args(oval, run, total), *sets])
+    _wait_for_checkpoint_after(proc, run, -1)
+    time.sleep(rng.uniform(0.0, 1.0))
+    proc.kill()
+    proc.communicate()
+    # Resume; SIGKILL at a random moment after its next checkpoint.
+    for _ in range(2):
+        done = _checkpointed_iteration(run)
+        proc = _train_process(resume)
+        _wait_for_checkpoint_after(proc, run, done)
+        time.sleep(rng.uniform(0.0, 0.5))
+        proc.kill()
+        proc.communicate()
+    # Resume; the second checkpoint write is torn by a SIGKILL.
+    done = _checkpointed_iteration(run)
+    proc = _train_process(resume, script=_TORN_WRITE)
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    assert (run / (ckpt.CHECKPOINT + ".tmp")).exists()  # the torn write
+    assert _checkpointed_iteration(run) > done  # the first write had landed whole
+    # Resume; SIGINT after its next checkpoint saves and exits cleanly.
+    done = _checkpointed_iteration(run)
+    proc = _train_process(resume)
+    _wait_for_checkpoint_after(proc, run, done)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    assert "interrupted: checkpoint saved" in out
+    # Resume to the end.
+    proc = _train_process(resume)
+    out, err = proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    assert _checkpointed_iteration(run) == 120
+    history = json.loads((run / rundir.RUN).read_text())["history"]
+    assert len(history) == 5 and all(h["changes"] == {} for h in history)
+
+    # The same run, never interrupted.
+    ref = tmp_path / "ref"
+    config = tiny_config(oval, total_steps=total, checkpoint_every=3, eval_every=1280)
+    train.train(config, ref, progress=False)
+    assert rows(run) == rows(ref)
+    summary = "evals/summary.jsonl"
+    assert (run / summary).read_text() == (ref / summary).read_text()
+    a, _ = ckpt.read_checkpoint(run / ckpt.CHECKPOINT)
+    b, _ = ckpt.read_checkpoint(ref / ckpt.CHECKPOINT)
+    for key in b:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert sorted(p.name for p in (run / "evals").glob("*.npz")) == sorted(
+        p.name for p in (ref / "evals").glob("*.npz")
+    )
