@@ -15,6 +15,17 @@ parameters first. This script
   ``python -m a4wd_jax.evaluate RUN --checkpoint latest`` reads;
 * removes ``checkpoint.npz`` / ``checkpoint.json``: the training state of the old code
   cannot be resumed by the new one.
+
+``--upgrade RUN ...`` brings exports written by that first conversion (before policy
+exports recorded ``normalize_obs`` and the car, and before the observation count was
+an integer) to the current format: the two fields from the run's ``config.json``, the
+count as int32 (it is 1e-4, the prior, in those identity statistics, so it becomes 0;
+unused with ``normalize_obs`` off). The parameters are copied bit for bit.
+
+``--value-mean-scaled RUN ...`` converts a ``metrics.csv`` whose ``value_mean`` column
+was written in the learner's scaled units (before ``ppo`` logged it in the env's
+units): the column is divided by the run's ``reward_scale``. Only
+``experiments/results/cpu_active_s0`` needed it.
 """
 
 from __future__ import annotations
@@ -67,6 +78,48 @@ def convert(run_dir: Path) -> Path:
     return path
 
 
+def upgrade(run_dir: Path) -> Path:
+    """Rewrite ``run_dir/policy.msgpack`` in the current policy format."""
+    from flax import serialization
+
+    config = TrainConfig.from_json((run_dir / "config.json").read_text())
+    path = run_dir / LATEST_POLICY
+    record = serialization.msgpack_restore(path.read_bytes())
+    if record.get("format") != ckpt.POLICY_FORMAT:
+        raise SystemExit(f"{path}: format {record.get('format')}, expected 1")
+    record.setdefault("normalize_obs", bool(config.normalize_obs))
+    record.setdefault("car", config.car)
+    stats = record["obs_stats"]
+    stats["count"] = np.asarray(stats["count"]).astype(np.int32)
+    ckpt._write_atomic(path, serialization.msgpack_serialize(record))
+    return path
+
+
+def rescale_value_mean(run_dir: Path) -> Path:
+    """``value_mean`` of ``run_dir/metrics.csv`` from scaled to the env's units."""
+    import csv
+
+    config = TrainConfig.from_json((run_dir / "config.json").read_text())
+    path = run_dir / "metrics.csv"
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames, list(reader)
+    for row in rows:
+        row["value_mean"] = repr(float(row["value_mean"]) / config.reward_scale)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+    return path
+
+
 if __name__ == "__main__":
-    for arg in sys.argv[1:]:
-        print(convert(Path(arg)))
+    args = sys.argv[1:]
+    step = convert
+    if args and args[0] in ("--upgrade", "--value-mean-scaled"):
+        step = upgrade if args[0] == "--upgrade" else rescale_value_mean
+        args = args[1:]
+    for arg in args:
+        print(step(Path(arg)))
