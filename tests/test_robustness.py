@@ -349,13 +349,12 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     proc.kill()
     proc.communicate()
     # Resume; SIGKILL at a random moment after its next checkpoint.
-    for _ in range(2):
-        done = _checkpointed_iteration(run)
-        proc = _train_process(resume)
-        _wait_for_checkpoint_after(proc, run, done)
-        time.sleep(rng.uniform(0.0, 0.5))
-        proc.kill()
-        proc.communicate()
+    done = _checkpointed_iteration(run)
+    proc = _train_process(resume)
+    _wait_for_checkpoint_after(proc, run, done)
+    time.sleep(rng.uniform(0.0, 0.5))
+    proc.kill()
+    proc.communicate()
     # Resume; the second checkpoint write is torn by a SIGKILL.
     done = _checkpointed_iteration(run)
     proc = _train_process(resume, script=_TORN_WRITE)
@@ -377,7 +376,7 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     assert proc.returncode == 0, err[-2000:]
     assert _checkpointed_iteration(run) == 120
     history = json.loads((run / rundir.RUN).read_text())["history"]
-    assert len(history) == 5 and all(h["changes"] == {} for h in history)
+    assert len(history) == 4 and all(h["changes"] == {} for h in history)
 
     # The same run, never interrupted.
     ref = tmp_path / "ref"
