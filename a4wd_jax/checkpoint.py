@@ -164,6 +164,12 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
         raise CheckpointError(f"{path}: not a checkpoint ({kind}: {e})") from None
     if fmt != STATE_FORMAT:
         raise CheckpointError(f"{path}: format {fmt}, this code reads {STATE_FORMAT}")
+    if not isinstance(meta, dict) or not all(
+        isinstance(meta.get(k), int) for k in ("iteration", "env_steps")
+    ):
+        raise CheckpointError(f"{path}: its record has no iteration and env_steps")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a checkpoint (no state arrays)")
     return state, meta
 
 
@@ -297,6 +303,8 @@ def _read_policy(path: Path) -> dict:
         record["meta"] = json.loads(record["meta"])
         for key in ("format", "policy_dist", "normalize_obs", "params", "obs_stats"):
             record[key]
+        if not isinstance(record["meta"], dict):
+            raise TypeError("its record is not a JSON object")
     except Exception as e:  # msgpack raises several unrelated types on bad bytes
         raise CheckpointError(f"{path}: not a policy export ({e})") from None
     return record

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 
 from a4wd_jax.distributions import check_kind
@@ -112,6 +113,8 @@ class TrainConfig:
                 raise ValueError(
                     f"{field.name} must be {_TYPE_NAMES[field.type]}, got {value!r}"
                 )
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{field.name} must be finite, got {value!r}")
         return self
 
     def validate(self, num_devices: int = 1) -> TrainConfig:
@@ -206,7 +209,11 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
-        """Parse ``to_json``'s output; ValueError on unknown or missing fields."""
+        """Parse ``to_json``'s output.
+
+        ValueError on unknown fields or a config older than ``policy_dist``; other
+        missing fields take today's defaults.
+        """
         data = json.loads(text)
         known = {f.name for f in dataclasses.fields(cls)}
         if set(data) - known:

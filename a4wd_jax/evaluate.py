@@ -127,8 +127,10 @@ def evaluate(
     """Drive ``laps`` deterministic laps, write telemetry and summary; return it."""
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "evaluation"
-    out.mkdir(parents=True, exist_ok=True)
     trainer, params, obs_stats, meta, label = restore(run_dir, checkpoint)
+    if not isinstance(meta, dict):
+        meta = {}
+    out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i in range(laps):
         lap = trainer.evaluate(params, obs_stats, seed=i)
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--laps must be >= 1")
     try:
         summary = evaluate(args.run_dir, args.checkpoint, args.laps, args.out)
-    except (OSError, ValueError, TypeError) as e:  # CheckpointError, TrackError too
+    except (OSError, ValueError, TypeError, KeyError) as e:  # CheckpointError too
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{summary['checkpoint']} policy, {summary['env_steps']} env steps")

@@ -74,28 +74,44 @@ def _json(data) -> str:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from a4wd_jax.checkpoint import _write_atomic
+
+    _write_atomic(path, text.encode())
+
+
+def is_owned(name: str) -> bool:
+    """A top-level name that a run writes (or a temporary file of one)."""
+    return name in OWNED or (name.endswith(".tmp") and name[:-4] in OWNED)
+
+
+def _sync(tag: str) -> None:
+    """All processes meet here (several hosts); nothing on one process."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(tag)
 
 
 def git_revision() -> str | None:
     """The package checkout's commit (``+dirty`` with local changes), or None."""
     root = Path(__file__).resolve().parents[1]
-    try:
-        rev = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True
+
+    def git(*args):
+        return subprocess.run(
+            ["git", *args], cwd=root, capture_output=True, text=True, timeout=10
         )
+
+    try:
+        top = git("rev-parse", "--show-toplevel")
+        # An installed package inside some other repository is not its checkout.
+        if top.returncode or Path(top.stdout.strip()).resolve() != root:
+            return None
+        rev = git("rev-parse", "HEAD")
         if rev.returncode:
             return None
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-        )
+        dirty = git("status", "--porcelain", "--untracked-files=no")
         return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-    except OSError:
+    except (OSError, subprocess.SubprocessError):
         return None
 
 
@@ -167,6 +183,9 @@ class RunDir:
         """
         if self.path.exists() and not self.path.is_dir():
             raise RunDirError(f"{self.path} is a file, not a run directory")
+        # Everything that could fail is done before the folder is touched.
+        config_text = config.to_json()
+        run_text = _json({"created": provenance(command), "history": []})
         present = sorted(p.name for p in self.path.iterdir()) if self.exists() else []
         if present and not overwrite:
             hint = (
@@ -179,12 +198,13 @@ class RunDir:
                 f"{', ...' if len(present) > 5 else ''}): {hint}choose another --out "
                 "or pass --overwrite"
             )
-        foreign = [name for name in present if name not in OWNED]
+        foreign = [name for name in present if not is_owned(name)]
         if foreign:
             raise RunDirError(
                 f"--overwrite {self.path}: it holds files that are not a run's "
                 f"({', '.join(foreign[:5])}); remove them yourself"
             )
+        _sync("a4wd_jax.rundir.create.checked")
         if self.writer:
             for name in present:
                 target = self.path / name
@@ -193,9 +213,9 @@ class RunDir:
                 else:
                     target.unlink()
             (self.path / EVALS).mkdir(parents=True, exist_ok=True)
-            _write_text_atomic(self / CONFIG, config.to_json())
-            record = {"created": provenance(command), "history": []}
-            _write_text_atomic(self / RUN, _json(record))
+            _write_text_atomic(self / CONFIG, config_text)
+            _write_text_atomic(self / RUN, run_text)
+        _sync("a4wd_jax.rundir.create.written")
         return self
 
     def exists(self) -> bool:
@@ -235,12 +255,27 @@ class RunDir:
         changes = check_resumable(self.config(), new)
         if self.writer:
             record = self.record()
+            history = record.setdefault("history", [])
+            last = history[-1].get("config") if history else None
+            if last is not None:  # changes since the last recorded resume
+                try:
+                    changes = config_changes(TrainConfig(**_tuples(last)), new)
+                except (TypeError, ValueError):
+                    pass
             entry = provenance(command)
-            entry.update(iteration=iteration, env_steps=env_steps, changes=changes)
-            record.setdefault("history", []).append(entry)
-            _write_text_atomic(self / RUN, _json(record))
-            if changes:
+            entry.update(
+                iteration=iteration,
+                env_steps=env_steps,
+                changes=changes,
+                config=dataclasses.asdict(new),
+            )
+            history.append(entry)
+            # config.json first: a crash between the two writes leaves the change
+            # applied and unrecorded, and the next resume records it (against the
+            # last entry's config).
+            if changes or new != self.config():
                 _write_text_atomic(self / CONFIG, new.to_json())
+            _write_text_atomic(self / RUN, _json(record))
         return changes
 
     def record(self) -> dict:
@@ -249,9 +284,14 @@ class RunDir:
         if not path.exists():
             return {"created": None, "history": []}
         try:
-            return json.loads(path.read_text())
+            record = json.loads(path.read_text())
         except ValueError as e:
             raise RunDirError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(record, dict) or not isinstance(
+            record.get("history", []), list
+        ):
+            raise RunDirError(f"{path}: not a run record (no history list)")
+        return record
 
     def trim(self, iteration: int, env_steps: int) -> None:
         """Drop what was logged after the checkpoint (iteration, env steps).
@@ -263,6 +303,9 @@ class RunDir:
         """
         if not self.writer:
             return
+        for stale in self.path.glob("*.tmp"):  # a write a crash cut short
+            if is_owned(stale.name):
+                stale.unlink()
         self._trim_metrics(iteration)
         summary = self / SUMMARY
         if summary.exists():
@@ -296,6 +339,10 @@ class RunDir:
             writer.writeheader()
             writer.writerows(rows)
         os.replace(tmp, path)
+
+
+def _tuples(config: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
 
 
 def _complete(row: dict) -> bool:

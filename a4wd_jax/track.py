@@ -981,7 +981,8 @@ def save_table(track: Track, path: str | Path, meta: dict) -> None:
     path = Path(path)
     arrays = to_numpy(track)
     np.savez_compressed(path.with_suffix(".npz"), **arrays)
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    text = json.dumps(meta, indent=2, allow_nan=False)
+    path.with_suffix(".json").write_text(text + "\n")
 
 
 def load_table(path: str | Path, name: str | None = None) -> Track:

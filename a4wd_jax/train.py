@@ -1,19 +1,21 @@
 """Train the racing agent: ``python -m a4wd_jax.train --envs 2048``.
 
 The host loop around the compiled PPO iterations of :mod:`a4wd_jax.ppo`: it logs,
-evaluates and checkpoints between compiled calls. A run directory holds
+evaluates and checkpoints between compiled calls. The run directory
+(:mod:`a4wd_jax.rundir`, its owner) holds
 
-* ``config.json``: the full :class:`a4wd_jax.config.TrainConfig`;
+* ``config.json`` (the :class:`a4wd_jax.config.TrainConfig`) and ``run.json`` (command
+  line, git revision, versions, and the history of resumes and their changes);
 * ``metrics.csv``: one row per iteration (losses, rewards, explored and exploited lap
-  times, env steps/s);
-* ``tb/``: TensorBoard event files of the same scalars;
-* ``checkpoint.npz`` (+ ``checkpoint.json``): the whole training state (parameters,
-  optimizer, counters, RNG keys, env states), written atomically (a temporary file
-  renamed over the old one), so a crash leaves the last complete checkpoint;
+  times, env steps/s); ``tb/``: TensorBoard event files of the same scalars;
+* ``checkpoint.msgpack``: the whole training state keyed by name, one atomic file
+  (:mod:`a4wd_jax.checkpoint`), so a crash leaves the last complete checkpoint;
+  ``policy.msgpack`` / ``best_policy.msgpack``: the latest and the best-lap policy;
 * ``evals/``: the telemetry of every deterministic evaluation lap (``.npz``).
 
-Ctrl-C saves a checkpoint and exits; ``--resume DIR`` continues bit for bit where the
-run stopped. A NaN in a loss or the parameters stops the run, names the iteration and
+Ctrl-C or SIGTERM saves a checkpoint and exits; ``--resume DIR`` continues bit for bit
+where the run stopped (after a SIGKILL too, from the last checkpoint). A NaN in a loss,
+the parameters or the observation statistics stops the run, names the iteration and
 keeps the last good checkpoint.
 
 Multi-device: the envs are sharded over ``jax.devices()`` along a 1-D mesh; the
@@ -50,7 +52,7 @@ from a4wd_jax.networks import ActorCritic
 
 
 class TrainingError(RuntimeError):
-    """Training cannot go on (non-finite loss or parameters, bad checkpoint)."""
+    """Training cannot go on (a non-finite loss, parameters or statistics)."""
 
 
 # ------------------------------------------------------------------------------------
@@ -247,9 +249,16 @@ def keep_best_with_checkpoint(run_dir: Path) -> None:
     """Copy the best-lap policy as it stands at a checkpoint (atomically)."""
     best = run_dir / BEST_POLICY
     if best.exists() and jax.process_index() == 0:
-        tmp = run_dir / (BEST_AT_CHECKPOINT + ".tmp")
-        tmp.write_bytes(best.read_bytes())
-        os.replace(tmp, run_dir / BEST_AT_CHECKPOINT)
+        ckpt._write_atomic(run_dir / BEST_AT_CHECKPOINT, best.read_bytes())
+
+
+def check_best_files(run_dir: Path) -> None:
+    """CheckpointError if a best-lap policy file of ``run_dir`` is unreadable."""
+    for name in (BEST_POLICY, BEST_AT_CHECKPOINT):
+        if (run_dir / name).exists():
+            meta = ckpt.policy_meta(run_dir / name)
+            if not isinstance(meta.get("env_steps"), int):
+                raise ckpt.CheckpointError(f"{run_dir / name}: no env_steps record")
 
 
 def best_for_resume(run_dir: Path, env_steps: int) -> float:
@@ -261,13 +270,17 @@ def best_for_resume(run_dir: Path, env_steps: int) -> float:
     or removed if there was none then.
     """
     best = run_dir / BEST_POLICY
+    if jax.process_index() != 0:
+        return best_lap(run_dir)
     if best.exists() and ckpt.policy_meta(best)["env_steps"] > env_steps:
         kept = run_dir / BEST_AT_CHECKPOINT
         if kept.exists() and ckpt.policy_meta(kept)["env_steps"] <= env_steps:
             os.replace(kept, best)
-            keep_best_with_checkpoint(run_dir)
         else:
             best.unlink()
+    # The copy now matches the checkpoint (a crash may have kept it from being
+    # refreshed when the checkpoint landed).
+    keep_best_with_checkpoint(run_dir)
     return best_lap(run_dir)
 
 
@@ -418,34 +431,39 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
 def restore(trainer: Trainer, run: rundir.RunDir, command=None):
     """The state to resume from ``run``'s checkpoint, and its last evaluation.
 
-    The template comes from ``eval_shape`` (nothing is compiled or run). The resume
-    is recorded in ``run.json`` with the config changes (only
-    :data:`a4wd_jax.rundir.RESUMABLE` fields may change), the logs are trimmed back
-    to the checkpoint, and ``policy.msgpack`` is rewritten from it (a crash between
-    the checkpoint and its export leaves an older export).
+    Everything is read and checked before anything is written: the checkpoint (onto
+    a template from ``eval_shape``: nothing is compiled or run), the config changes
+    (only :data:`a4wd_jax.rundir.RESUMABLE` fields may change) and the best-lap
+    files. Then the resume is recorded in ``run.json``, the logs are trimmed back to
+    the checkpoint, ``policy.msgpack`` is rewritten from it (a crash between the
+    checkpoint and its export leaves an older export) and the best-lap policy is
+    made to belong to the checkpoint's past (:func:`best_for_resume`).
 
     Returns:
       (state, the evaluation columns of the latest evaluation before the
-      checkpoint, the env steps of that evaluation or None).
+      checkpoint, the env steps of that evaluation or None, the best lap [s]).
     """
     config = trainer.config
     ts, meta = ckpt.load_checkpoint(run.path, trainer.state_template())
     iteration, steps = int(ts.iteration), int(ts.env_steps)
-    if int(meta["iteration"]) != iteration or int(meta["env_steps"]) != steps:
+    if meta.get("iteration") != iteration or meta.get("env_steps") != steps:
         raise ckpt.CheckpointError(
-            f"{run.path}: the checkpoint's record (iteration {meta['iteration']}) "
+            f"{run.path}: the checkpoint's record (iteration {meta.get('iteration')}) "
             f"does not belong to its state (iteration {iteration})"
         )
+    rundir.check_resumable(run.config(), config)
+    check_best_files(run.path)
     run.record_resume(config, iteration, steps, command)
     run.trim(iteration, steps)
     exploited = no_evaluation()
-    saved = dict(meta.get("last_evaluation", meta.get("exploited", {})))
+    saved = meta.get("last_evaluation", meta.get("exploited", {}))
+    saved = dict(saved) if isinstance(saved, dict) else {}
     eval_steps = saved.pop("env_steps", None)
     exploited.update(
         {k: math.nan if v is None else v for k, v in saved.items() if k in exploited}
     )
     ckpt.export_policy(run / LATEST_POLICY, ts.params, ts.obs_stats, config, meta)
-    return ts, exploited, eval_steps
+    return ts, exploited, eval_steps, best_for_resume(run.path, steps)
 
 
 def train(
@@ -483,10 +501,12 @@ def train(
         trainer = Trainer(config)
     eval_steps = None
     if resume:
-        ts, exploited, eval_steps = restore(trainer, run, command)
+        if overwrite:
+            raise rundir.RunDirError("--overwrite cannot be used with --resume")
+        ts, exploited, eval_steps, best_time = restore(trainer, run, command)
         log = MetricsLog(run.path, keep_steps=int(ts.env_steps))
         last_good = run / ckpt.CHECKPOINT
-        best = {"lap_time": best_for_resume(run.path, int(ts.env_steps))}
+        best = {"lap_time": best_time}
     else:
         run.create(config, command, overwrite)
         ts = trainer.init(config.seed)
@@ -741,7 +761,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         except TrackError as e:
             raise ValueError(str(e)) from None
-    except (ValueError, TypeError, OSError, TrainingError) as e:
+    except (ValueError, TypeError, KeyError, OSError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"done: {int(ts.env_steps)} env steps, run directory {run.path}")

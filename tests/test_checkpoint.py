@@ -165,3 +165,21 @@ def test_resume_drops_a_best_lap_found_after_the_checkpoint(tmp_path):
     # A best from before the checkpoint stays.
     best_at(1200, 93.0)
     assert train.best_for_resume(tmp_path, 1500) == 93.0
+
+
+def test_a_crash_before_the_best_copy_does_not_lose_the_best(tmp_path):
+    """A best found before a checkpoint whose copy a crash prevented survives a
+    second crash (the copy is refreshed on resume)."""
+    params, stats = _policy()
+
+    def best_at(steps, lap):
+        meta = {"env_steps": steps, "lap_time": lap}
+        ckpt.export_policy(tmp_path / train.BEST_POLICY, params, stats, BETA, meta)
+
+    best_at(1000, 95.0)
+    train.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1000 steps
+    best_at(1400, 93.0)  # then the checkpoint at 1500 lands, a crash before the copy
+    assert train.best_for_resume(tmp_path, 1500) == 93.0  # resumed from 1500
+    best_at(1800, 91.0)  # a new best after it, then a second crash
+    assert train.best_for_resume(tmp_path, 1500) == 93.0
+    assert ckpt.policy_meta(tmp_path / train.BEST_POLICY)["env_steps"] == 1400

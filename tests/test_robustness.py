@@ -99,6 +99,14 @@ def test_run_directory_records_provenance(finished_run, oval):
     assert not {n for n in names if n.endswith(".tmp")}
 
 
+def test_a_relative_track_path_is_stored_absolute(oval, tmp_path, monkeypatch):
+    monkeypatch.chdir(Path(oval).parent)
+    args = train._parser().parse_args(["--track", Path(oval).name, "--preset", "tiny"])
+    assert train.config_from_args(args).track == str(Path(oval).resolve())
+    args = train._parser().parse_args(["--track", "brondehach"])
+    assert train.config_from_args(args).track == "brondehach"  # a shipped name
+
+
 def test_a_new_run_refuses_a_used_folder_and_overwrite_spares_foreign_files(tmp_path):
     config = cfg.preset("tiny")
     run = rundir.RunDir(tmp_path / "run").create(config, ["x"])
@@ -107,6 +115,10 @@ def test_a_new_run_refuses_a_used_folder_and_overwrite_spares_foreign_files(tmp_
         rundir.RunDir(run.path).create(config)
     rundir.RunDir(run.path).create(config, overwrite=True)
     assert not (run / "metrics.csv").exists() and (run / "config.json").exists()
+    # A write that a crash cut short is the run's own: overwrite removes it too.
+    (run / "checkpoint.msgpack.tmp").write_bytes(b"torn")
+    rundir.RunDir(run.path).create(config, overwrite=True)
+    assert not (run / "checkpoint.msgpack.tmp").exists()
     (run / "my_notes.txt").write_text("keep me")
     with pytest.raises(rundir.RunDirError, match="my_notes.txt"):
         rundir.RunDir(run.path).create(config, overwrite=True)
@@ -151,6 +163,9 @@ def test_resume_applies_what_may_change_and_records_it(finished_run, tmp_path, c
     assert train.main(["--resume", str(run), "--no-progress"]) == 0
     assert len(rows(run)) == 4
     assert ckpt.checkpoint_meta(run)["env_steps"] == 512
+    # The new eval_every was applied: evaluations after 384 and 512 steps.
+    summary = (run / rundir.SUMMARY).read_text().splitlines()
+    assert [json.loads(line)["env_steps"] for line in summary] == [384, 512]
 
 
 def test_checkpoint_is_keyed_by_name_without_derived_outputs(finished_run):
@@ -186,6 +201,7 @@ def _bad_xml(tmp_path: Path) -> str:
         (["--set", "gamma=2"], "gamma must be in (0, 1]"),
         (["--set", "gamma"], "--set expects FIELD=VALUE"),
         (["--set", "num_envs=many"], "num_envs must be an integer, got 'many'"),
+        (["--set", "ent_coef=NaN"], "ent_coef must be finite, got nan"),
         (["--resume", "{tmp}"], "no config.json"),
     ],
     ids=lambda x: x if isinstance(x, str) else " ".join(x)[:30],
@@ -336,7 +352,7 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     """SIGKILL at random moments, a SIGKILL in the middle of a checkpoint write and a
     SIGINT, each followed by --resume: the run ends exactly as one that was never
     interrupted (every metric row and every array of the final checkpoint)."""
-    total = 128 * 120
+    total = 128 * 200
     sets = ["--set", "checkpoint_every=3", "--set", "eval_every=1280"]
     run = tmp_path / "run"
     resume = ["--resume", str(run), "--no-progress"]
@@ -374,7 +390,7 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     proc = _train_process(resume)
     out, err = proc.communicate()
     assert proc.returncode == 0, err[-2000:]
-    assert _checkpointed_iteration(run) == 120
+    assert _checkpointed_iteration(run) == 200
     history = json.loads((run / rundir.RUN).read_text())["history"]
     assert len(history) == 4 and all(h["changes"] == {} for h in history)
 
