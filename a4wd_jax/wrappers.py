@@ -99,20 +99,66 @@ class EpisodeWrapper(Wrapper):
         return nstate.replace(info=info)
 
 
+def reset_where_done(reset, done, keys, current, capacity: int):
+    """Fresh starts for the finished envs only: ``current`` with those rows replaced.
+
+    ``reset(keys [K]) -> (pipeline_state, obs)`` of K envs. The first ``capacity``
+    finished envs (in index order) are reset from their own keys, as a reset of the
+    whole batch would reset them, and scattered back; on a step where more than
+    ``capacity`` envs finished, the whole batch is reset and selected with ``done``.
+    Either way env i's new start is ``reset(keys[i])`` and the other envs keep
+    ``current``: the same states as resetting the whole batch, at K / N of the cost
+    on most steps.
+
+    Args:
+      reset: batched reset of ``(pipeline_state, obs)`` from a batch of keys.
+      done: [N] bool. keys: [N] keys. current: the batch's (pipeline_state, obs).
+      capacity: K, the finished envs reset without a whole-batch reset.
+    """
+    n = done.shape[0]
+
+    def where_done(new, old):
+        mask = jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim))
+        return jnp.where(mask, new, old)
+
+    def whole(_):
+        return jax.tree_util.tree_map(where_done, reset(keys), current)
+
+    def some(_):
+        (idx,) = jnp.nonzero(done, size=capacity, fill_value=n)
+        fresh = reset(keys[jnp.minimum(idx, n - 1)])
+        # Slots past the finished envs hold index n: dropped by the scatter.
+        return jax.tree_util.tree_map(
+            lambda old, new: old.at[idx].set(new, mode="drop"), current, fresh
+        )
+
+    def none(_):
+        return current
+
+    count = jnp.sum(done)
+    branch = jnp.where(count == 0, 0, jnp.where(count <= capacity, 1, 2))
+    return jax.lax.switch(branch, (none, some, whole), None)
+
+
 class AutoResetWrapper(Wrapper):
     """Resets each finished env afresh (new key) and keeps ``info["final_obs"]``.
 
     Each env's key lives in ``info["rng"]``; it is split on every step, one half for
-    a possible reset. The resets run only on steps where some env finished
-    (``lax.cond`` over the batch), and replace ``pipeline_state`` and ``obs`` where
-    ``done``. ``info["final_obs"]`` is the observation the env reached on this step,
-    before any reset (equal to ``obs`` where not done).
+    a possible reset. Only the finished envs are reset (:func:`reset_where_done`: up
+    to ``reset_capacity`` of them, default N / 16, without touching the others, the
+    whole batch on the rare steps where more finish), and ``pipeline_state`` and
+    ``obs`` are replaced where ``done``. ``info["final_obs"]`` is the observation the
+    env reached on this step, before any reset (equal to ``obs`` where not done).
 
     When the env's reset ignores its key (``reset_is_deterministic``: standing
     starts), a fresh reset is the same state every time; it is computed once, kept in
     ``info["first_state"]``, and reused, which is exactly what resetting afresh would
     give at none of the cost (a reset includes a lidar scan).
     """
+
+    def __init__(self, env: Env, reset_capacity: int | None = None):
+        super().__init__(env)
+        self.reset_capacity = reset_capacity
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
@@ -131,29 +177,40 @@ class AutoResetWrapper(Wrapper):
     def _deterministic(self) -> bool:
         return bool(getattr(self.env, "reset_is_deterministic", False))
 
+    def _capacity(self, n: int) -> int:
+        if self.reset_capacity is not None:
+            return max(1, min(self.reset_capacity, n))
+        return max(1, n // 16)
+
     def step(self, state: State, action: jax.Array) -> State:
         nstate = self.env.step(state, action)
         keys, reset_keys = _split(state.info["rng"])
         done = nstate.done > 0.0
+        current = (nstate.pipeline_state, nstate.obs)
+        if self._deterministic():
+            first = state.info["first_state"]
 
-        def where_done(new, old):
-            mask = jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim))
-            return jnp.where(mask, new, old)
+            def where_done(new, old):
+                mask = jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim))
+                return jnp.where(mask, new, old)
 
-        def fresh(_):
-            if self._deterministic():
-                first = state.info["first_state"]
-            else:
-                new = self.env.reset(reset_keys)
-                first = (new.pipeline_state, new.obs)
-            return jax.tree_util.tree_map(
-                where_done, first, (nstate.pipeline_state, nstate.obs)
+            pipeline_state, obs = jax.tree_util.tree_map(where_done, first, current)
+        elif done.ndim == 1:
+
+            def reset(k):
+                new = self.env.reset(k)
+                return new.pipeline_state, new.obs
+
+            pipeline_state, obs = reset_where_done(
+                reset, done, reset_keys, current, self._capacity(done.shape[0])
             )
-
-        def keep(_):
-            return nstate.pipeline_state, nstate.obs
-
-        pipeline_state, obs = jax.lax.cond(jnp.any(done), fresh, keep, None)
+        else:  # a single env (no batch axis)
+            new = self.env.reset(reset_keys)
+            pipeline_state, obs = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(done, a, b),
+                (new.pipeline_state, new.obs),
+                current,
+            )
         info = dict(nstate.info)
         info["rng"] = keys
         info["final_obs"] = nstate.obs

@@ -118,3 +118,65 @@ def test_standing_start_reset_equals_a_fresh_reset():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # The finished episode's last observation is kept apart.
     assert not np.allclose(np.asarray(st.info["final_obs"]), np.asarray(st.obs))
+
+
+def test_reset_where_done_equals_a_whole_batch_reset():
+    """Only the finished envs are reset, each from its own key: the same states as
+    resetting all N and selecting with done, for 0, 1, K, K + 1 and N finished."""
+    n, k = 8, 3
+    env = W.VmapWrapper(E.make_env(start="random"))
+
+    def reset(keys):
+        st = env.reset(keys)
+        return st.pipeline_state, st.obs
+
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    current = reset(jax.random.split(jax.random.PRNGKey(2), n))
+    fn = jax.jit(lambda done: W.reset_where_done(reset, done, keys, current, k))
+    whole = reset(keys)
+    rng = np.random.default_rng(0)
+    for count in (0, 1, k, k + 1, n):
+        done = np.zeros(n, bool)
+        done[rng.choice(n, count, replace=False)] = True
+        got = fn(jnp.asarray(done))
+        for g, new, old in zip(
+            jax.tree_util.tree_leaves(got),
+            jax.tree_util.tree_leaves(whole),
+            jax.tree_util.tree_leaves(current),
+            strict=True,
+        ):
+            g, new, old = np.asarray(g), np.asarray(new), np.asarray(old)
+            # The others are untouched, bit for bit. A reset of K envs is the same
+            # computation as one of N, but XLA vectorises a batch of K differently:
+            # float results may differ in the last bits (seen: up to 4 ulp in a lidar
+            # ray, 0.06 mm of 149 m).
+            np.testing.assert_array_equal(g[~done], old[~done], err_msg=str(count))
+            if np.issubdtype(g.dtype, np.floating):
+                np.testing.assert_allclose(
+                    g[done], new[done], rtol=1e-6, atol=1e-30, err_msg=str(count)
+                )
+            else:
+                np.testing.assert_array_equal(g[done], new[done], err_msg=str(count))
+
+
+def test_auto_reset_capacity_does_not_change_the_states():
+    """Random starts, short episodes: capacity 1 (partial resets and, when two envs
+    finish together, the whole-batch fallback) gives the states of capacity N (to
+    float32 rounding: see the test above)."""
+    runs = []
+    for capacity in (1, N):
+        base = W.EpisodeWrapper(
+            W.VmapWrapper(E.make_env(start="random", time_limit=0.25), N)
+        )
+        env = W.AutoResetWrapper(base, reset_capacity=capacity)
+        step = jax.jit(env.step)
+        st = env.reset(jax.random.PRNGKey(3))
+        for _ in range(12):
+            st = step(st, DRIVE)
+        runs.append(jax.tree_util.tree_leaves((st.pipeline_state, st.obs, st.info)))
+    for a, b in zip(*runs, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(a, b)
