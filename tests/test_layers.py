@@ -20,6 +20,7 @@ HIGHER = {
     "distributions",
     "normalization",
     "checkpoint",
+    "rundir",
     "ppo",
     "train",
     "evaluate",
