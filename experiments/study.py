@@ -215,16 +215,20 @@ def run_summary(run_dir: Path) -> dict:
     )  # first iteration with a finished sampled lap
 
     # Training wall time up to each row: the gaps between rows, except pauses between
-    # sessions (a gap over 5 min counts as the iteration's own duration).
-    elapsed, clock = {}, 0.0
+    # sessions (a gap over 5 min counts as the iteration's own duration; an iteration
+    # that itself lasted over 5 min was paused inside, and counts as a median one).
+    elapsed, clock, owns = {}, 0.0, []
     for prev, row in zip([None, *rows[:-1]], rows, strict=True):
         own = 0.0
         if _num(row["env_steps_per_s"]) > 0:
             own = (
                 int(row["env_steps"]) - int(prev["env_steps"] if prev else 0)
             ) / _num(row["env_steps_per_s"])
+        owns.append(own)
+    typical = statistics.median(owns) if owns else 0.0
+    for prev, row, own in zip([None, *rows[:-1]], rows, owns, strict=True):
         gap = _num(row["wall_time"]) - _num(prev["wall_time"]) if prev else own
-        clock += gap if 0.0 <= gap <= 300.0 else own
+        clock += gap if 0.0 <= gap <= 300.0 else (own if own <= 300.0 else typical)
         elapsed[row["iteration"]] = clock
 
     def minutes(row):
