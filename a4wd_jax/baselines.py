@@ -17,8 +17,10 @@ longest of the three central lidar rays (0 and +-11.25 deg): the speed from whic
 car could brake to rest within the free distance it sees, at a deceleration ``a`` well
 below the tyres' limit.
 A proportional law on the speed error drives all four wheel torques (active car) or
-the pedal (passive car), with braking capped below the level that locks the front
-wheels (the cars have no ABS, and a locked front wheel cannot steer).
+the pedal (passive and fixed-split car), with braking capped below the level that
+locks the front wheels (the cars have no ABS, and a locked front wheel cannot steer).
+The driver gives the active car's four wheels the same torque, so its fixed-split
+lap is its active lap.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ class DriverGains:
 
 
 def centre_line_driver(
-    obs: jax.Array, telemetry: dict, passive: bool, gains: DriverGains | None = None
+    obs: jax.Array, telemetry: dict, pedal_car: bool, gains: DriverGains | None = None
 ) -> jax.Array:
     """One action of the scripted driver.
 
@@ -57,7 +59,9 @@ def centre_line_driver(
       obs: [28] the env's observation.
       telemetry: the env's ``info["telemetry"]`` (uses ``angle``, ``d``, ``vx``,
         ``yaw_rate``).
-      passive: True for the passive car (action: steer, pedal).
+      pedal_car: True for the cars driven by one pedal, the passive and the
+        fixed-split car (action: steer, pedal); False for the active car (steer and
+        the same torque on all four wheels).
       gains: driver gains.
 
     Returns:
@@ -76,7 +80,7 @@ def centre_line_driver(
         g.v_max, jnp.sqrt(2.0 * g.decel * jnp.maximum(free - g.margin, 0.0)) + 5.0
     )
     pedal = jnp.clip(g.k_v * (target - v), -g.max_brake, 1.0)
-    if passive:
+    if pedal_car:
         return jnp.stack([steer, pedal])
     return jnp.concatenate([steer[None], jnp.full(4, pedal)])
 
@@ -89,9 +93,9 @@ def drive_episode(
     Returns:
       (telemetry [T, ...], metrics [T], alive [T]) as :func:`wrappers.run_episode`.
     """
-    passive = env.action_size == 2
+    pedal_car = env.action_size == 2  # the passive and the fixed-split car
 
     def act(state):
-        return centre_line_driver(state.obs, state.info["telemetry"], passive, gains)
+        return centre_line_driver(state.obs, state.info["telemetry"], pedal_car, gains)
 
     return run_episode(env, act, key, max_steps)

@@ -1,4 +1,4 @@
-"""The study's two cars, built from TORCS's car7-trb1 figures.
+"""The study's cars, built from TORCS's car7-trb1 figures, and the car kinds.
 
 :data:`CAR7` holds the figures of TORCS 1.3.7's ``cars/car7-trb1/car7-trb1.xml``
 (units converted to SI the way TORCS's ``GfParmGetNum`` does); every derived figure is
@@ -12,6 +12,27 @@ and SPEC §3. ``tests/test_cars.py`` checks :data:`CAR7` against the XML file.
   a central viscous coupler (torque biases of TORCS's 4WD car pw-206wrc) and front and
   rear limited-slip differentials with car7's rear settings (our conversion, SPEC §3).
 
+Three car kinds (:data:`KINDS`, :func:`kind`) name what an agent drives: its action
+and the physics under it.
+
+* ``"active"``: :func:`active_4wd`, action (steer, FL, FR, RL, RR);
+* ``"passive"``: :func:`passive_4wd`, action (steer, pedal);
+* ``"fixed_split"``: the powertrain ablation of SPEC §7 (issue 12): the active car's
+  four motors and four brakes driven by one pedal, action (steer, pedal). It is an
+  action map on the active car, not another car: :func:`fixed_split_controls` turns
+  (steer, pedal) into the active car's (steer, pedal, pedal, pedal, pedal), and
+  :func:`make` gives the active car's parameters. Pedal +1 is full motor torque on
+  every wheel, -1 full brake on every wheel, linear in between: driving, every motor
+  gives the same fraction of the torque available at its wheel's speed (equal torque
+  below the base speed); braking keeps the brakes' own front/rear ratio, 5848 N m
+  front to 2163 N m rear per wheel (73 % of the brake torque on the front axle,
+  TORCS's brake repartition 0.54 with car7's discs and pistons), so the fronts lock
+  first. Everything else (mass, tyres, aero, steering, motor limits) is the active
+  car's. The only difference from the active car is that the agent cannot split
+  torque between the wheels: trained like the other two, it separates what the
+  electric motors give (against the passive car) from what torque vectoring gives
+  (against the active car), which the study could not.
+
 Mass: 1150 kg, the car with driver and without fuel, for both cars (TORCS would add
 86 kg for a full tank, counting 1 kg per litre); the same mass keeps the comparison of
 the two powertrains fair, and it is the mass of TORCS's static loads and inertia.
@@ -19,13 +40,15 @@ the two powertrains fair, and it is the mass of TORCS's static loads and inertia
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from a4wd_jax import powertrain as pt
-from a4wd_jax.dynamics import G, Surface, VehicleParams
+from a4wd_jax.dynamics import G, Surface, VehicleParams, is_passive
 from a4wd_jax.tire import TireParams, shape_coefficients
 
 _RPM = 2.0 * math.pi / 60.0  # rad/s per rpm
@@ -347,11 +370,99 @@ def passive_4wd(skid_factor: float = 0.0, car: dict = CAR7) -> VehicleParams:
     return _chassis(car, train, skid_factor)
 
 
+@dataclasses.dataclass(frozen=True)
+class CarKind:
+    """A car as an agent sees it: its action and the physics that action drives."""
+
+    name: str  # "active" | "passive" | "fixed_split"
+    physics: str  # the parameters it drives: "active" (motors) | "passive" (engine)
+    action_names: tuple[str, ...]  # the action's components, in order
+    label: str  # for figures and logs, e.g. "fixed-split 4WD"
+
+    @property
+    def action_size(self) -> int:
+        return len(self.action_names)
+
+
+_KINDS = {
+    "active": CarKind(
+        "active", "active", ("steer", "FL", "FR", "RL", "RR"), "active 4WD"
+    ),
+    "passive": CarKind("passive", "passive", ("steer", "pedal"), "passive 4WD"),
+    "fixed_split": CarKind(
+        "fixed_split", "active", ("steer", "pedal"), "fixed-split 4WD"
+    ),
+}
+KINDS: tuple[str, ...] = tuple(_KINDS)  # ("active", "passive", "fixed_split")
+
+
+def kind(name: str) -> CarKind:
+    """The car kind called ``name``; ValueError naming the valid kinds otherwise."""
+    if not isinstance(name, str) or name not in _KINDS:
+        raise ValueError(f"unknown car {name!r}: expected one of {list(KINDS)}")
+    return _KINDS[name]
+
+
+def fixed_split_controls(action: jax.Array) -> jax.Array:
+    """The fixed-split car's action map: (steer, pedal) -> the active car's controls.
+
+    Args:
+      action: [..., 2] steer, pedal.
+
+    Returns:
+      [..., 5] steer, then the pedal on each wheel FL, FR, RL, RR (+1 full motor
+      torque, -1 full brake: the brakes' own front/rear ratio).
+    """
+    action = jnp.asarray(action)
+    pedal = action[..., 1:2]
+    return jnp.concatenate([action[..., :1], pedal, pedal, pedal, pedal], axis=-1)
+
+
+def controls(name: str, action: jax.Array) -> jax.Array:
+    """The physics controls (:func:`a4wd_jax.dynamics.step`) of car ``name``'s action.
+
+    The identity for the active and the passive car, :func:`fixed_split_controls`
+    for the fixed split.
+
+    Args:
+      name: the car kind.
+      action: [..., A] the kind's action (A = ``kind(name).action_size``).
+
+    Raises:
+      ValueError: an unknown kind, or an action whose last axis is not A.
+    """
+    car = kind(name)
+    action = jnp.asarray(action)
+    if action.shape[-1:] != (car.action_size,):
+        raise ValueError(
+            f"the {name} car takes {car.action_size} action components "
+            f"{car.action_names}, got shape {action.shape}"
+        )
+    return fixed_split_controls(action) if name == "fixed_split" else action
+
+
+def check_params(name: str, params: VehicleParams) -> None:
+    """ValueError unless ``params`` are the physics car ``name`` drives."""
+    want = kind(name).physics
+    have = "passive" if is_passive(params) else "active"
+    if want != have:
+        raise ValueError(
+            f"the {name} car drives the {want} car's parameters, got the {have} car's"
+        )
+
+
 def make(name: str, skid_factor: float = 0.0) -> VehicleParams:
-    """The car called ``"active"`` or ``"passive"``; a clear error otherwise."""
+    """The parameters of car kind ``name`` (one of :data:`KINDS`).
+
+    ``"fixed_split"`` gives the active car's parameters: it is an action map on
+    them (:func:`controls`), not another car.
+
+    Raises:
+      ValueError: an unknown kind (the message lists the valid ones) or a skid factor
+        outside [0, 1].
+    """
     builders = {"active": active_4wd, "passive": passive_4wd}
-    if name not in builders:
-        raise ValueError(f"unknown car {name!r}: expected one of {sorted(builders)}")
+    physics = kind(name).physics
     if not (isinstance(skid_factor, int | float) and 0.0 <= skid_factor <= 1.0):
         raise ValueError(f"skid_factor must be a number in [0, 1], got {skid_factor!r}")
-    return builders[name](skid_factor=float(skid_factor))
+    return builders[physics](skid_factor=float(skid_factor))

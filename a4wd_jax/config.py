@@ -33,6 +33,7 @@ import json
 import math
 from dataclasses import dataclass
 
+from a4wd_jax.cars import KINDS as CAR_KINDS
 from a4wd_jax.distributions import check_kind
 
 PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
@@ -47,7 +48,7 @@ class TrainConfig:
 
     preset: str = "cpu"
     # What is trained.
-    car: str = "active"  # "active" | "passive"
+    car: str = "active"  # "active" | "passive" | "fixed_split" (a4wd_jax.cars.KINDS)
     track: str = "brondehach"  # shipped name or a path to a TORCS XML / TUMFTM CSV
     skid_factor: float = 0.0  # [-] TORCS tyre skid factor (0 = "pro")
     start: str = "standing"  # env start: "standing" | "random"
@@ -181,8 +182,8 @@ class TrainConfig:
                 raise ValueError(
                     f"{name} must be true or false, got {getattr(self, name)!r}"
                 )
-        if self.car not in ("active", "passive"):
-            raise ValueError(f"car must be 'active' or 'passive', got {self.car!r}")
+        if self.car not in CAR_KINDS:
+            raise ValueError(f"car must be one of {list(CAR_KINDS)}, got {self.car!r}")
         if self.batch_size % self.minibatch_size:
             raise ValueError(
                 f"num_envs * rollout_steps = {self.batch_size} is not a multiple of "

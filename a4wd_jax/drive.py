@@ -1,6 +1,9 @@
-"""Drive both cars through scripted manoeuvres and print what they did.
+"""Drive the cars through scripted manoeuvres and print what they did.
 
-``python -m a4wd_jax.drive [--car active|passive|both] [--skid-factor K]``
+``python -m a4wd_jax.drive [--car active|passive|fixed_split|both|all]
+[--skid-factor K]`` (``both``, the default: the active and the passive car; ``all``:
+the three). The fixed-split car's manoeuvres give the active car's figures: they
+command the same torque on every wheel, which is what its pedal does.
 
 Three manoeuvres on a flat road (brondehach's road surface), 500 Hz physics:
 
@@ -30,10 +33,24 @@ def _first_time(mask: np.ndarray) -> float:
     return float(idx[0] * DT) if idx.size else float("nan")
 
 
-def launch(params: dynamics.VehicleParams, seconds: float = 12.0) -> dict:
-    """Full power from standstill."""
+def _pedal_controls(car: str, n: int, pedal: float) -> jax.Array:
+    """[n, controls] straight ahead with every torque or the pedal at ``pedal``."""
+    action = jnp.zeros((n, cars.kind(car).action_size)).at[:, 1:].set(pedal)
+    return cars.controls(car, action)
+
+
+def _car(params: dynamics.VehicleParams, car: str | None) -> str:
+    name = car or ("passive" if dynamics.is_passive(params) else "active")
+    cars.check_params(name, params)
+    return name
+
+
+def launch(
+    params: dynamics.VehicleParams, seconds: float = 12.0, car: str | None = None
+) -> dict:
+    """Full power from standstill (``car``: the kind; default the params' own)."""
     n = int(round(seconds / DT))
-    controls = jnp.zeros((n, dynamics.action_size(params))).at[:, 1:].set(1.0)
+    controls = _pedal_controls(_car(params, car), n, 1.0)
     _, info = jax.jit(dynamics.rollout)(params, dynamics.init_state(params), controls)
     vx = np.asarray(info["vx"])
     out = {
@@ -50,10 +67,12 @@ def launch(params: dynamics.VehicleParams, seconds: float = 12.0) -> dict:
     return out
 
 
-def braking(params: dynamics.VehicleParams, speed: float = 200 / 3.6) -> dict:
+def braking(
+    params: dynamics.VehicleParams, speed: float = 200 / 3.6, car: str | None = None
+) -> dict:
     """Full brakes from ``speed``, no ABS."""
     n = int(round(8.0 / DT))
-    controls = jnp.zeros((n, dynamics.action_size(params))).at[:, 1:].set(-1.0)
+    controls = _pedal_controls(_car(params, car), n, -1.0)
     state = dynamics.init_state(params, speed=speed)
     final, info = jax.jit(dynamics.rollout)(params, state, controls)
     vx = np.asarray(info["vx"])
@@ -67,16 +86,18 @@ def braking(params: dynamics.VehicleParams, speed: float = 200 / 3.6) -> dict:
     }
 
 
-def ramp_steer(params: dynamics.VehicleParams, speed: float = 30.0) -> dict:
+def ramp_steer(
+    params: dynamics.VehicleParams, speed: float = 30.0, car: str | None = None
+) -> dict:
     """Steering ramp to full lock over 6 s at a held speed."""
     n = int(round(6.0 / DT))
-    passive = dynamics.is_passive(params)
+    car = _car(params, car)
+    size = cars.kind(car).action_size
 
     def body(state, i):
         pedal = jnp.clip(0.5 * (speed - state.vx), -1.0, 1.0)
-        rest = jnp.stack([pedal]) if passive else jnp.full(4, pedal)
-        controls = jnp.concatenate([jnp.stack([i / n]), rest])
-        return dynamics.step(params, state, controls)
+        action = jnp.concatenate([jnp.stack([i / n]), jnp.full(size - 1, pedal)])
+        return dynamics.step(params, state, cars.controls(car, action))
 
     run = jax.jit(lambda s: jax.lax.scan(body, s, jnp.arange(n, dtype=jnp.float32)))
     _, info = run(dynamics.init_state(params, speed=speed))
@@ -93,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m a4wd_jax.drive", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--car", choices=["active", "passive", "both"], default="both")
+    parser.add_argument("--car", choices=[*cars.KINDS, "both", "all"], default="both")
     parser.add_argument(
         "--skid-factor",
         type=float,
@@ -101,13 +122,20 @@ def main(argv: list[str] | None = None) -> None:
         help="TORCS tyre skid factor: 0 = 'pro' (default), 0.3 = 'semi-pro'",
     )
     args = parser.parse_args(argv)
-    names = ["active", "passive"] if args.car == "both" else [args.car]
+    names = {"both": ["active", "passive"], "all": list(cars.KINDS)}.get(
+        args.car, [args.car]
+    )
     print(f"a4wd_jax scripted drive, physics at {1 / DT:.0f} Hz on {jax.devices()[0]}")
     for name in names:
         params = cars.make(name, skid_factor=args.skid_factor)
         t0 = time.perf_counter()
-        results = {**launch(params), **braking(params), **ramp_steer(params)}
-        print(f"\n{name} 4WD  ({time.perf_counter() - t0:.1f} s incl. compilation)")
+        results = {
+            **launch(params, car=name),
+            **braking(params, car=name),
+            **ramp_steer(params, car=name),
+        }
+        label = cars.kind(name).label
+        print(f"\n{label}  ({time.perf_counter() - t0:.1f} s incl. compilation)")
         for key, value in results.items():
             text = f"{value:.2f}" if isinstance(value, float) else value
             print(f"  {key:<32} {text}")

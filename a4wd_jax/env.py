@@ -20,7 +20,10 @@ Readings of the paper's ambiguities (also in README "Environment"):
 * Eq. 2 is charged on the raw action received (|a| capped at 1e3 inside it); the car
   is driven by ``clip(a, -1, 1)``; NaN/inf action entries count as 0 (both for Eq. 2
   and for driving) and are counted in ``metrics["nonfinite_actions"]``. Taken
-  literally Eq. 2 is smallest at |a| = 3 (0 there, 0.04 at 0, 0.0178 at 1).
+  literally Eq. 2 is smallest at |a| = 3 (0 there, 0.04 at 0, 0.0178 at 1). It is
+  summed over the components of the action the agent sends: five for the active
+  car, two for the passive and the fixed-split car (whose pedal is then put on all
+  four wheels), as the study charged its two-action passive car.
 * "angle < 0" (turning back) is read as ``cos(angle) < 0``: the car points backwards.
 * "speed < 0" (progress backwards) is read as the speed along the track
   ``ds/dt = (vx cos(angle) - vy sin(angle)) / (1 - curvature d)`` below
@@ -99,8 +102,15 @@ _DISTANCE_SCALES = ("track_length", "none")
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Everything about the environment that is not the car or the track (hashable)."""
+    """Everything about the environment but the car's parameters and the track.
 
+    Hashable (static under ``jit``). ``car`` names the car kind
+    (:data:`a4wd_jax.cars.KINDS`): the action the env takes and how it drives the
+    car's parameters (the fixed-split car's (steer, pedal) becomes the active car's
+    five controls, :func:`a4wd_jax.cars.controls`).
+    """
+
+    car: str = "active"  # "active" | "passive" | "fixed_split"
     finish_distance: float = 3900.0  # [m] episode distance of the finish (paper)
     time_limit: float = 150.0  # [s] truncation (not termination); inf = none
     p_sc: float = 15.0  # [-] Eq. 2 action scale
@@ -162,6 +172,7 @@ class EnvConfig:
             number(name, positive=False)
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        cars.kind(self.car)  # ValueError naming the valid kinds
         if self.start not in _STARTS:
             raise ValueError(f"start must be one of {_STARTS}, got {self.start!r}")
         if self.obs_distance_scale not in _DISTANCE_SCALES:
@@ -508,13 +519,20 @@ def step(
     Returns:
       The next `State`; ``done`` = terminated or truncated (time limit), with
       ``info["truncation"]`` = 1 only for the time limit.
+
+    Raises:
+      ValueError: (while tracing) an action of another size than ``config.car``'s,
+        or ``params`` that are not the physics of ``config.car``.
     """
+    cars.check_params(config.car, params)
     ps: EnvState = state.pipeline_state
     action = jnp.asarray(action, jnp.float32)
     finite_action = jnp.isfinite(action)
     action = jnp.where(finite_action, action, 0.0)
+    # Eq. 2 on the action the agent sent (2 components for the pedal cars), the car
+    # driven by its physics controls (the fixed split's pedal on all four wheels).
     r_act = action_penalty(action, config)
-    controls = jnp.clip(action, -1.0, 1.0)
+    controls = cars.controls(config.car, jnp.clip(action, -1.0, 1.0))
 
     car0 = ps.car
     angle0 = ps.angle
@@ -682,15 +700,20 @@ class RacingEnv(Env):
         return OBSERVATION_SIZE
 
     @property
+    def car(self) -> str:
+        """The car kind: ``"active"``, ``"passive"`` or ``"fixed_split"``."""
+        return self.config.car
+
+    @property
     def action_size(self) -> int:
-        return dynamics.action_size(self.params)
+        """5 for the active car, 2 for the passive and the fixed-split car."""
+        return cars.kind(self.config.car).action_size
 
     @property
     def action_names(self) -> tuple[str, ...]:
-        """Names of the action's components, in order (for logs)."""
-        if self.action_size == 5:
-            return ("steer", "FL", "FR", "RL", "RR")
-        return ("steer", "pedal")
+        """Names of the action's components, in order: ("steer", "FL", "FR", "RL",
+        "RR") for the active car, ("steer", "pedal") for the other two."""
+        return cars.kind(self.config.car).action_names
 
     @property
     def backend(self) -> str:
@@ -722,7 +745,9 @@ def make_env(
     """The racing environment of SPEC §4 (a ``brax.envs.base.Env``).
 
     Args:
-      car: ``"active"`` (steer + 4 wheel torques) or ``"passive"`` (steer + pedal).
+      car: ``"active"`` (steer + 4 wheel torques), ``"passive"`` (steer + pedal:
+        engine and gearbox) or ``"fixed_split"`` (steer + pedal: the active car's
+        motors and brakes, the pedal on all four wheels); :data:`a4wd_jax.cars.KINDS`.
       track: a shipped track name, a TORCS ``.xml`` / TUMFTM ``.csv`` / ``.npz`` path,
         or a `Track`.
       **overrides: fields of `EnvConfig` (e.g. ``finish_distance``, ``time_limit``,
@@ -735,13 +760,13 @@ def make_env(
       ValueError: unknown car, unknown override, or a bad value (the message says
         which); `a4wd_jax.track.TrackError` (a ValueError) for a bad track.
     """
-    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    names = {f.name for f in dataclasses.fields(EnvConfig)} - {"car"}
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise ValueError(
             f"unknown environment option(s) {unknown}: expected some of {sorted(names)}"
         )
-    config = EnvConfig(**overrides)
+    config = EnvConfig(car=car, **overrides)
     params = cars.make(car, skid_factor=config.skid_factor)
     if not isinstance(track, trk.Track):
         track = trk.load(track)

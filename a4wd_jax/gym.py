@@ -2,9 +2,11 @@
 
 Both run the jitted JAX env and hand numpy float32 arrays in and out. Spaces:
 observation ``Box(-inf, inf, (28,), float32)`` (SPEC §1's scaled table), action
-``Box(-1, 1, (5,) or (2,), float32)``. The env charges Eq. 2 on the action it
-receives, so a learner may send values outside the box on purpose (SPEC §4.1); the
-car is driven by the clipped action.
+``Box(-1, 1, (5,) or (2,), float32)``: (steer, FL, FR, RL, RR) for ``car="active"``,
+(steer, pedal) for ``"passive"`` and ``"fixed_split"`` (the adapters'
+``action_names``). The env charges Eq. 2 on the action it receives, so a learner
+may send values outside the box on purpose (SPEC §4.1); the car is driven by the
+clipped action.
 
 ``terminated`` is the env's termination (finish, crash, ...), ``truncated`` its time
 limit. ``info`` holds the telemetry of SPEC §4.2 and the metrics (reward terms,
@@ -75,6 +77,8 @@ class RacingGymEnv(gymnasium.Env):
         **overrides: Any,
     ):
         self.env = make_env(car, track, **overrides)
+        self.car = car
+        self.action_names = self.env.action_names
         self.observation_space, self.action_space = _spaces(self.env)
         self._reset = jax.jit(self.env.reset)
         self._step = jax.jit(self.env.step)
@@ -119,6 +123,8 @@ class RacingVectorEnv(VectorEnv):
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.env = make_env(car, track, **overrides)
+        self.car = car
+        self.action_names = self.env.action_names
         self.batched = wrap(self.env, num_envs)
         self.num_envs = num_envs
         self.single_observation_space, self.single_action_space = _spaces(self.env)
