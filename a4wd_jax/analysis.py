@@ -593,3 +593,40 @@ def json_safe(obj):
     if isinstance(obj, float) and not np.isfinite(obj):
         return None
     return obj
+
+
+# Telemetry files.
+
+CAR_KEY = "car"  # the car kind's name in a telemetry .npz (a 0-d string array)
+
+
+def save_telemetry(path, telemetry: dict, car: str) -> None:
+    """Write a lap's telemetry as a compressed ``.npz`` with the car kind's name.
+
+    Args:
+      path: the file (``.npz``).
+      telemetry: channel name -> array (SPEC §4.2).
+      car: the car kind, ``"active"``, ``"passive"`` or ``"fixed_split"``, stored
+        under :data:`CAR_KEY` (a string array: no pickle needed to read it).
+    """
+    if CAR_KEY in telemetry:
+        raise ValueError(f"the telemetry already has a channel {CAR_KEY!r}")
+    np.savez_compressed(path, **telemetry, **{CAR_KEY: np.asarray(str(car))})
+
+
+def load_telemetry(path, fallback: str | None = None) -> tuple[dict, str]:
+    """(telemetry, car kind) of a telemetry ``.npz`` written by :func:`save_telemetry`.
+
+    Files written before the car's name was recorded have none; their car is then
+    ``fallback`` if given (e.g. the run's config), else guessed as it was then:
+    ``"passive"`` when there is a ``gear`` channel, else ``"active"`` (such files
+    predate the fixed-split car, whose telemetry is the active car's).
+    """
+    with np.load(path) as data:
+        telemetry = {k: np.asarray(data[k]) for k in data.files}
+    car = telemetry.pop(CAR_KEY, None)
+    if car is not None:
+        return telemetry, str(car.item())
+    if fallback is not None:
+        return telemetry, fallback
+    return telemetry, ("passive" if "gear" in telemetry else "active")

@@ -3,9 +3,12 @@
 Each source is a run directory or a telemetry ``.npz``. For a run directory the lap
 is ``RUN_DIR/evaluation/lap_0.npz`` (written by :mod:`a4wd_jax.evaluate`) if it
 exists, else the latest deterministic lap of training (``evals/step_*.npz``); the
-track and car come from ``config.json`` and the learning curve from ``metrics.csv``.
-For a ``.npz`` the track is ``--track`` (default brondehach) and the car is passive
-when the telemetry has a ``gear`` channel.
+track from ``config.json``, the car from the lap file (else ``config.json``) and the
+learning curve from ``metrics.csv``. For a ``.npz`` the track is ``--track`` (default
+brondehach) and the car is the name the file records (``active``, ``passive`` or
+``fixed_split``; :func:`a4wd_jax.analysis.load_telemetry`); a file written before the
+name was recorded counts as passive when it has a ``gear`` channel, else as active.
+Any mix of the three cars can be compared.
 
 Writes to ``--out`` (default ``RUN_DIR/analysis`` or ``<npz folder>/analysis``):
 
@@ -43,7 +46,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from a4wd_jax import analysis as an  # noqa: E402
-from a4wd_jax import plots  # noqa: E402
+from a4wd_jax import cars, plots  # noqa: E402
 from a4wd_jax import track as trk  # noqa: E402
 
 WHEEL_COLORS = {
@@ -71,7 +74,7 @@ class Source:
     path: Path
     telemetry: dict
     track: trk.Track
-    car: str
+    car: str  # the car kind: "active" | "passive" | "fixed_split"
     run_dir: Path | None = None
     metrics: list[dict] = field(default_factory=list)
 
@@ -120,25 +123,31 @@ def load_source(spec: str, track: str = "brondehach", label: str | None = None):
     if path.is_dir():
         cfg = json.loads((path / "config.json").read_text())
         lap = _latest_lap(path)
-        tel = {k: np.asarray(v) for k, v in np.load(lap).items()}
+        # An older lap file records no car: the run's config names it.
+        tel, car = an.load_telemetry(lap, fallback=cfg["car"])
+        if car != cfg["car"]:
+            raise ValueError(
+                f"{lap}: a lap of the {car} car in a run of the {cfg['car']} car"
+            )
         return Source(
-            label=label or f"{cfg['car']} ({path.name})",
+            label=label or f"{car} ({path.name})",
             path=lap,
             telemetry=tel,
             track=trk.load(cfg["track"]),
-            car=cfg["car"],
+            car=car,
             run_dir=path,
             metrics=_read_metrics(path / "metrics.csv"),
         )
     if not path.exists():
         raise FileNotFoundError(f"{spec}: neither a run directory nor a .npz file")
-    tel = {k: np.asarray(v) for k, v in np.load(path).items()}
+    tel, car = an.load_telemetry(path)
+    cars.kind(car)  # a name this code does not know is an error, not a guess
     return Source(
         label=label or path.stem,
         path=path,
         telemetry=tel,
         track=trk.load(track),
-        car="passive" if "gear" in tel else "active",
+        car=car,
     )
 
 
@@ -211,7 +220,8 @@ def fig_lap(src: Source, turns, path: Path) -> Path:
         ax.grid(True, lw=0.3, alpha=0.6)
     lap = an.lap_summary(t)
     when = f"{lap['lap_time']:.2f} s" if lap["finished"] else "not finished"
-    fig.suptitle(f"{src.label} ({src.car} 4WD): {when}, {lap['distance']:.0f} m")
+    car = cars.kind(src.car).label
+    fig.suptitle(f"{src.label} ({car}): {when}, {lap['distance']:.0f} m")
     return _save(fig, path)
 
 

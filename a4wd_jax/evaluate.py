@@ -6,7 +6,8 @@ clipped or squashed, or the Beta's mean; :func:`a4wd_jax.distributions.mode_acti
 and writes to ``--out`` (default ``RUN_DIR/evaluation``):
 
 * ``lap_{i}.npz``: the full telemetry of lap ``i`` (SPEC §4.2, every agent step that
-  counts; per-wheel arrays ``[T, 4]`` in the order FL, FR, RL, RR);
+  counts; per-wheel arrays ``[T, 4]`` in the order FL, FR, RL, RR) and the car kind's
+  name (``car``; :func:`a4wd_jax.analysis.load_telemetry` reads both);
 * ``summary.json``: per lap: finished, lap time [s], distance [m], termination reason,
   steps, top speed [m/s], peak combined g; plus the run, checkpoint and env steps.
 
@@ -136,7 +137,7 @@ def evaluate(
         lap = trainer.evaluate(params, obs_stats, seed=i)
         tel = lap["telemetry"]
         path = out / f"lap_{i}.npz"
-        np.savez_compressed(path, **tel)
+        analysis.save_telemetry(path, tel, trainer.config.car)
         stats = analysis.lap_summary(tel) if tel["time"].size else {}
         rows.append(
             {

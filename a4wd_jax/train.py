@@ -11,7 +11,8 @@ evaluates and checkpoints between compiled calls. The run directory
 * ``checkpoint.msgpack``: the whole training state keyed by name, one atomic file
   (:mod:`a4wd_jax.checkpoint`), so a crash leaves the last complete checkpoint;
   ``policy.msgpack`` / ``best_policy.msgpack``: the latest and the best-lap policy;
-* ``evals/``: the telemetry of every deterministic evaluation lap (``.npz``).
+* ``evals/``: the telemetry of every deterministic evaluation lap (``.npz``, with the
+  car kind's name, :func:`a4wd_jax.analysis.save_telemetry`).
 
 Ctrl-C or SIGTERM saves a checkpoint and exits; ``--resume DIR`` continues bit for bit
 where the run stopped (after a SIGKILL too, from the last checkpoint). A NaN in a loss,
@@ -47,6 +48,7 @@ from a4wd_jax import analysis, ppo, rundir, wrappers
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import distributions as dist
 from a4wd_jax import normalization as obs_norm
+from a4wd_jax.cars import KINDS as CAR_KINDS
 from a4wd_jax.config import PRESETS, TrainConfig, preset
 from a4wd_jax.networks import ActorCritic
 
@@ -415,8 +417,10 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
             run_dir / BEST_POLICY, ts.params, ts.obs_stats, trainer.config, record
         )
     if jax.process_index() == 0:
-        np.savez_compressed(
-            run_dir / "evals" / f"step_{steps:012d}.npz", **lap["telemetry"]
+        analysis.save_telemetry(
+            run_dir / "evals" / f"step_{steps:012d}.npz",
+            lap["telemetry"],
+            trainer.config.car,
         )
         with open(run_dir / "evals" / "summary.jsonl", "a") as f:
             line = json.dumps(analysis.json_safe(record), allow_nan=False)
@@ -621,11 +625,18 @@ def train(
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m a4wd_jax.train",
-        description="Train PPO on the active or passive 4WD car (SB3 semantics, one "
-        "compiled loop). Any TrainConfig field can be set with --set FIELD=VALUE.",
+        description="Train PPO on the active, passive or fixed-split 4WD car (SB3 "
+        "semantics, one compiled loop). Any TrainConfig field can be set with --set "
+        "FIELD=VALUE.",
     )
     p.add_argument("--envs", type=int, help="number of parallel envs")
-    p.add_argument("--car", choices=["active", "passive"])
+    p.add_argument(
+        "--car",
+        choices=CAR_KINDS,
+        help="active (steer + 4 wheel torques), passive (steer + pedal: engine and "
+        "gearbox) or fixed_split (steer + pedal: the active car's motors and brakes, "
+        "the pedal on all four wheels); default active",
+    )
     p.add_argument(
         "--track", help="shipped track name or a TORCS XML / TUMFTM CSV path"
     )
