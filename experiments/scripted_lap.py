@@ -2,10 +2,12 @@
 
 ``python experiments/scripted_lap.py [--out docs]``: drives the scripted centre-line
 driver (``a4wd_jax.baselines``: Stanley steering, a speed target from the forward
-lidar, braking kept below wheel lock) over the paper's standing-start 3900 m with the
-active and the passive car, prints the lap times, and writes
+lidar, braking kept below wheel lock) over the paper's standing-start 3900 m with
+each car of ``--cars`` (default the active and the passive car; the fixed split's lap
+is the active car's, the driver giving every wheel the same torque), prints the lap
+times, and writes
 ``scripted_lap_{car}.png`` (track map coloured by speed) and ``scripted_lap_{car}.npz``
-(the telemetry).
+(the telemetry, with the car's name).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from a4wd_jax import baselines, make_env, plots
+from a4wd_jax import analysis, baselines, cars, make_env, plots
 
 
 def scripted_lap(car: str, track: str = "brondehach", seed: int = 0) -> dict:
@@ -43,15 +45,23 @@ def main() -> None:
         "--out", default="docs", help="folder for the PNG and NPZ files"
     )
     parser.add_argument("--track", default="brondehach")
+    parser.add_argument(
+        "--cars",
+        default="active,passive",
+        help=f"comma-separated, some of {','.join(cars.KINDS)}",
+    )
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for car in ("active", "passive"):
+    names = [c for c in args.cars.split(",") if c]
+    for car in names:
+        cars.kind(car)  # an unknown name fails before any lap
+    for car in names:
         t0 = time.perf_counter()
         lap = scripted_lap(car, args.track)
         tel = lap["telemetry"]
         print(
-            f"{car:>7}: {lap['reason']}, {lap['distance']:.0f} m in "
+            f"{car:>11}: {lap['reason']}, {lap['distance']:.0f} m in "
             f"{lap['lap_time']:.2f} s (top {tel['speed'].max() * 3.6:.0f} km/h, "
             f"max |track_pos| {np.abs(tel['track_pos']).max():.2f}; "
             f"{time.perf_counter() - t0:.1f} s wall incl. compile)"
@@ -62,10 +72,10 @@ def main() -> None:
             values=tel["speed"] * 3.6,
             line_xy=(tel["x"], tel["y"]),
             label="speed [km/h]",
-            title=f"scripted driver, {car} 4WD: {lap['lap_time']:.2f} s "
+            title=f"scripted driver, {cars.kind(car).label}: {lap['lap_time']:.2f} s "
             f"for {lap['distance']:.0f} m",
         )
-        np.savez_compressed(out / f"scripted_lap_{car}.npz", **tel)
+        analysis.save_telemetry(out / f"scripted_lap_{car}.npz", tel, car)
 
 
 if __name__ == "__main__":

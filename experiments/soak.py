@@ -44,9 +44,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from a4wd_jax import cars, evaluate, ppo, wrappers
 from a4wd_jax import distributions as dist
 from a4wd_jax import env as E  # noqa: N812
-from a4wd_jax import evaluate, ppo, wrappers
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUPS = ("uniform", "extreme", "policy")
@@ -229,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=10_000_000, help="agent steps, total")
     p.add_argument("--envs", type=int, default=2048)
-    p.add_argument("--car", choices=("active", "passive"), default="active")
+    p.add_argument("--car", choices=cars.KINDS, default="active")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--out", type=Path, help="JSON path (default runs/soak_<car>_s<seed>.json)"

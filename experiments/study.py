@@ -7,10 +7,10 @@ before any run):
   preset, chosen on the active and the passive car with seeds 0 and 1 at one env-step
   budget (``--budget``, default 20 M): ``clipped_gaussian`` (SB3), ``tanh_gaussian``,
   ``beta``, each without and with observation normalisation.
-* ``campaign``: every car (active, passive; fixed-split once the references issue
-  provides it) with seeds 0, 1, 2 at the campaign budget (default 100 M), plus one run
-  per car with the tyre skid factor 0.3 (SPEC §3), with the setting ``select`` chose
-  (``--dist``, ``--norm``).
+* ``campaign``: every car (``--cars``, default all three: active, passive and the
+  fixed split, SPEC §7-8) with seeds 0, 1, 2 at the campaign budget (default 100 M),
+  plus one run per car with the tyre skid factor 0.3 (SPEC §3), with the setting
+  ``select`` chose (``--dist``, ``--norm``).
 
 Each run lives in ``runs/study/<stage>/<name>`` (ignored by git) and is trained by the
 ordinary trainer: an interrupted run (Ctrl-C, a crash, the end of a session) resumes
@@ -369,7 +369,11 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=int, help="env steps per run")
     p.add_argument("--dist", default="clipped_gaussian", help="campaign's policy_dist")
     p.add_argument("--norm", action="store_true", help="campaign: normalize_obs")
-    p.add_argument("--cars", default="active,passive", help="campaign's cars")
+    p.add_argument(
+        "--cars",
+        default="active,passive,fixed_split",
+        help="campaign's cars, comma-separated (default all three)",
+    )
     p.add_argument("--only", default="", help="runs whose name starts with this")
     p.add_argument("--minutes", type=float, default=math.inf, help="wall-time limit")
     p.add_argument("--list", action="store_true", help="list the runs and stop")
@@ -387,6 +391,11 @@ def main(argv=None) -> int:
         runs = select_runs(args.budget or 20_000_000)
     else:
         cars = [c for c in args.cars.split(",") if c]
+        from a4wd_jax.cars import KINDS
+
+        unknown = [c for c in cars if c not in KINDS]
+        if unknown:
+            p.error(f"--cars: unknown car(s) {unknown}: expected some of {list(KINDS)}")
         runs = campaign_runs(args.budget or 100_000_000, args.dist, args.norm, cars)
     runs = [r for r in runs if r.name.startswith(args.only)]
     if args.list:
