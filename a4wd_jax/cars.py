@@ -447,7 +447,7 @@ def check_params(name: str, params: VehicleParams) -> None:
     have = "passive" if is_passive(params) else "active"
     if want != have:
         raise ValueError(
-            f"the {name} car drives the {want} car's parameters, got the {have} car's"
+            f"car {name!r} drives the {want} car's parameters, got the {have} car's"
         )
 
 

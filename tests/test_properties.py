@@ -1,6 +1,7 @@
 """Property-based tests of the env's robustness (SPEC §4.5) and terminations (§1).
 
-Two properties, for both cars, with hypothesis:
+Two properties, for the three cars (the fixed split drives the active car's physics
+with the pedal cars' two-component action), with hypothesis:
 
 * any action sequence (NaN, +-inf, +-1e30, float32's largest value, denormals and
   ordinary values mixed), from a standing start or a random valid state, keeps every
@@ -48,7 +49,7 @@ from a4wd_jax import dynamics
 from a4wd_jax import env as E  # noqa: N812
 from a4wd_jax import track as trk
 
-CARS = ("active", "passive")
+CARS = ("active", "passive", "fixed_split")
 STEPS = 32  # agent steps per example: one sequence, or as many independent states
 MAX_SPEED = 90.0  # [m/s]
 SETTINGS = settings(
