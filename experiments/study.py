@@ -122,6 +122,21 @@ def steps_done(run_dir: Path) -> int:
     return 0 if meta is None else int(meta["env_steps"])
 
 
+def exported_steps(run: Run) -> int:
+    """Env steps of the run's committed export (its metrics.csv's last row), or 0.
+
+    Run directories live under runs/ (not committed) and are lost with the machine;
+    a run whose export already reaches its budget is complete and is not trained
+    again.
+    """
+    path = RESULTS / run.stage / run.name / "metrics.csv"
+    try:
+        rows = list(csv.DictReader(path.read_text().splitlines()))
+    except OSError:
+        return 0
+    return int(float(rows[-1]["env_steps"])) if rows else 0
+
+
 def train_run(run: Run, deadline: float) -> bool:
     """Train ``run`` until its budget or the deadline; True when it is complete."""
     from a4wd_jax import config as cfg
@@ -131,6 +146,8 @@ def train_run(run: Run, deadline: float) -> bool:
     run_dir = RUNS / run.stage / run.name
     config = cfg.preset("cpu", **run.overrides).validate()
     resume = RunDir(run_dir).has_checkpoint()
+    if not resume and exported_steps(run) >= config.total_steps:
+        return True  # complete in the committed export
     if run_dir.exists() and not resume:
         # Stopped before its first checkpoint: nothing to continue, start afresh.
         shutil.rmtree(run_dir)
@@ -400,7 +417,7 @@ def main(argv=None) -> int:
     runs = [r for r in runs if r.name.startswith(args.only)]
     if args.list:
         for r in runs:
-            done = steps_done(RUNS / r.stage / r.name)
+            done = max(steps_done(RUNS / r.stage / r.name), exported_steps(r))
             print(f"{r.name}: {done / 1e6:.1f} / {r.overrides['total_steps'] / 1e6} M")
         return 0
     deadline = time.time() + args.minutes * 60.0
@@ -411,8 +428,9 @@ def main(argv=None) -> int:
         print(f"== {r.stage}/{r.name}", flush=True)
         complete = train_run(r, deadline)
         interrupted = not complete and time.time() < deadline
+        done = max(steps_done(RUNS / r.stage / r.name), exported_steps(r))
         print(
-            f"   {steps_done(RUNS / r.stage / r.name) / 1e6:.1f} M env steps, "
+            f"   {done / 1e6:.1f} M env steps, "
             f"{'complete' if complete else 'to be continued'}",
             flush=True,
         )
