@@ -103,16 +103,42 @@ def campaign_runs(budget: int, dist: str, norm: bool, cars) -> list[Run]:
     return out
 
 
-def export(run: Run) -> Path:
-    """Copy the run's small results into experiments/results/<stage>/<name>."""
+# What a run that is not complete also exports, so that another machine (a later
+# session) resumes it: the checkpoint and the files a resume reads besides KEEP.
+RESUME = ("run.json", "checkpoint.msgpack", "best_policy.checkpoint.msgpack")
+
+
+def export(run: Run, complete: bool = False) -> Path:
+    """Copy the run's small results into experiments/results/<stage>/<name>.
+
+    An incomplete run also exports its checkpoint (RESUME); a complete one drops it.
+    """
     src, dst = RUNS / run.stage / run.name, RESULTS / run.stage / run.name
-    for rel in KEEP:
-        if (src / rel).exists():
+    for rel in KEEP + RESUME:
+        if rel in RESUME and complete:
+            (dst / rel).unlink(missing_ok=True)
+        elif (src / rel).exists():
             (dst / rel).parent.mkdir(parents=True, exist_ok=True)
             tmp = dst / (rel + ".tmp")
             shutil.copyfile(src / rel, tmp)
             tmp.replace(dst / rel)
     return dst
+
+
+def restore(run: Run) -> bool:
+    """Rebuild a lost run directory from its export's checkpoint; True if it did."""
+    src, dst = RESULTS / run.stage / run.name, RUNS / run.stage / run.name
+    if dst.exists() or not (src / "checkpoint.msgpack").exists():
+        return False
+    tmp = dst.with_name(dst.name + ".restoring")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for rel in KEEP + RESUME:
+        if (src / rel).exists():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src / rel, tmp / rel)
+    tmp.replace(dst)
+    print(f"   restored {dst} from {src}", flush=True)
+    return True
 
 
 def steps_done(run_dir: Path) -> int:
@@ -145,6 +171,7 @@ def train_run(run: Run, deadline: float) -> bool:
 
     run_dir = RUNS / run.stage / run.name
     config = cfg.preset("cpu", **run.overrides).validate()
+    restore(run)
     resume = RunDir(run_dir).has_checkpoint()
     if not resume and exported_steps(run) >= config.total_steps:
         return True  # complete in the committed export
@@ -156,7 +183,7 @@ def train_run(run: Run, deadline: float) -> bool:
         if saved != config:
             raise SystemExit(f"{run_dir}: its config.json differs from the study's")
         if steps_done(run_dir) >= config.total_steps:
-            export(run)
+            export(run, complete=True)
             return True
     trainer = train.Trainer(config)
     remaining = deadline - time.time()
@@ -177,8 +204,9 @@ def train_run(run: Run, deadline: float) -> bool:
         stop_after_iterations=calls,
         trainer=trainer,
     )
-    export(run)
-    return steps_done(run_dir) >= config.total_steps
+    complete = steps_done(run_dir) >= config.total_steps
+    export(run, complete=complete)
+    return complete
 
 
 def _rate(run_dir: Path) -> float | None:
