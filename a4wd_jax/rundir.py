@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
+import fcntl
 import json
 import os
 import platform
@@ -40,11 +42,13 @@ METRICS = "metrics.csv"
 EVALS = "evals"
 SUMMARY = "evals/summary.jsonl"
 TB = "tb"
+LOCK = "run.lock"  # held (flock) by the process that trains in the folder
 # What a run writes at its top level (an --overwrite removes only these).
 OWNED = frozenset(
     {
         CONFIG,
         RUN,
+        LOCK,
         METRICS,
         EVALS,
         TB,
@@ -163,9 +167,60 @@ class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.writer = jax.process_index() == 0
+        self._lock = None
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name
+
+    # ---------------------------------------------------------------- one trainer
+
+    def lock(self) -> RunDir:
+        """Hold the folder for this process: RunDirError if another holds it.
+
+        An advisory ``flock`` on ``run.lock`` (process 0 only), released by
+        :meth:`unlock` or when the process ends in any way (SIGKILL included), so a
+        crash never leaves the folder locked. Two trainers in one folder (a second
+        ``--resume`` while the first runs) would overwrite each other's checkpoints.
+        """
+        if not self.writer or self._lock is not None:
+            return self
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"{self.path} is a file, not a run directory")
+        self.path.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            if e.errno in (errno.EAGAIN, errno.EACCES):
+                raise RunDirError(
+                    f"{self.path} is in use by another process (pid {holder}): wait "
+                    "for it to finish, or stop it (Ctrl-C saves a checkpoint)"
+                ) from None
+            raise
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock = fd
+        return self
+
+    def unlock(self) -> None:
+        if self._lock is not None:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            os.close(self._lock)
+            self._lock = None
+
+    def in_use(self) -> bool:
+        """Whether another process holds the folder now (see :meth:`lock`)."""
+        if not (self / LOCK).exists() or self._lock is not None:
+            return False
+        probe = RunDir(self.path)
+        try:
+            probe.lock()
+        except RunDirError:
+            return True
+        probe.unlock()
+        return False
 
     # ---------------------------------------------------------------- a new run
 
@@ -187,6 +242,7 @@ class RunDir:
         config_text = config.to_json()
         run_text = _json({"created": provenance(command), "history": []})
         present = sorted(p.name for p in self.path.iterdir()) if self.exists() else []
+        present = [name for name in present if name != LOCK]  # ours, if held
         if present and not overwrite:
             hint = (
                 f"continue it with --resume {self.path}, or "

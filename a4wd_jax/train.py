@@ -500,7 +500,20 @@ def train(
       CheckpointError: no usable checkpoint on resume. TrainingError: a non-finite
         loss or parameters.
     """
-    run = rundir.RunDir(run_dir)
+    run = rundir.RunDir(run_dir).lock()
+    try:
+        return _train(
+            config, run, resume, progress, stop_after_iterations, trainer, command,
+            overwrite,
+        )  # fmt: skip
+    finally:
+        run.unlock()
+
+
+def _train(
+    config, run, resume, progress, stop_after_iterations, trainer, command, overwrite
+):
+    """:func:`train` in a run directory that this process holds."""
     if trainer is None or trainer.config != config:
         trainer = Trainer(config)
     eval_steps = None

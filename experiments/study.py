@@ -171,6 +171,8 @@ def train_run(run: Run, deadline: float) -> bool:
 
     run_dir = RUNS / run.stage / run.name
     config = cfg.preset("cpu", **run.overrides).validate()
+    if RunDir(run_dir).in_use():
+        raise SystemExit(f"{run_dir} is in use by another process (see its run.lock)")
     restore(run)
     resume = RunDir(run_dir).has_checkpoint()
     if not resume and exported_steps(run) >= config.total_steps:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -123,6 +124,55 @@ def test_a_new_run_refuses_a_used_folder_and_overwrite_spares_foreign_files(tmp_
     with pytest.raises(rundir.RunDirError, match="my_notes.txt"):
         rundir.RunDir(run.path).create(config, overwrite=True)
     assert (run / "my_notes.txt").read_text() == "keep me"
+
+
+def test_a_folder_in_use_is_refused(finished_run, oval, tmp_path, capsys):
+    """A second trainer (a --resume while the first runs) is refused, files intact."""
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    before = sorted(
+        (p.name, p.stat().st_size) for p in run.iterdir() if p.name != "run.lock"
+    )
+    holder = rundir.RunDir(run).lock()  # flock: a second open file is refused too
+    try:
+        assert train.main(["--resume", str(run), "--total-steps", "512"]) == 2
+        assert f"is in use by another process (pid {os.getpid()})" in error_line(capsys)
+        fresh = tmp_path / "fresh"
+        rundir.RunDir(fresh).lock()
+        assert train.main(tiny_args(oval, fresh)) == 2
+        assert "is in use by another process" in error_line(capsys)
+    finally:
+        holder.unlock()
+    after = sorted(
+        (p.name, p.stat().st_size) for p in run.iterdir() if p.name != "run.lock"
+    )
+    assert after == before
+
+
+def test_a_killed_holder_leaves_the_folder_usable(tmp_path):
+    """The lock dies with its process (SIGKILL), and a fresh run may use the folder."""
+    run = tmp_path / "run"
+    code = (
+        "import sys, time\n"
+        "from a4wd_jax.rundir import RunDir\n"
+        "RunDir(sys.argv[1]).lock()\n"
+        "print('held', flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(run)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        assert rundir.RunDir(run).in_use()
+        assert (run / "run.lock").read_text().strip() == str(proc.pid)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not rundir.RunDir(run).in_use()
+    # Only the (released) lock file is there: the folder counts as empty.
+    rundir.RunDir(run).create(cfg.preset("tiny"))
+    assert (run / "config.json").exists()
 
 
 def test_trim_drops_what_came_after_the_checkpoint(tmp_path):
