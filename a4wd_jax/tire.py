@@ -17,7 +17,8 @@ with ``alpha`` positive when the wheel's velocity points left of its heading giv
 negative (rightward) lateral force.
 
 All functions work element-wise, so the four wheels (trailing axis of 4, order FL, FR,
-RL, RR) are one call.
+RL, RR) are one call. In float32, ``atan`` and ``sin`` of the shape are polynomials
+(:func:`atan_f32`, :func:`sin_f32`, within 1.5 ulp) that XLA vectorises and fuses.
 """
 
 from __future__ import annotations
@@ -26,12 +27,140 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from a4wd_jax.pytree import pytree_dataclass
 
 # Below this combined slip the force direction is undefined; the tiny offset keeps
 # kappa / s finite (F(s) / s -> B C F_max as s -> 0) and its gradient finite at s = 0.
 _SLIP_EPS2 = 1e-12
+
+# float32 atan and sin for the tyre curve as polynomials XLA vectorises and fuses
+# (its CPU atan and sin are scalar library calls: most of a physics step's time).
+# Coefficients: least squares on Chebyshev nodes in float64 of (atan(x) / x - 1) / z on
+# z = x^2 in [0, 1], and of the sine and cosine series remainders on [0, (pi/4)^2].
+# Worst error against the correctly rounded value, measured on every float32 of each
+# binade from 2^-8 up (sampled below): atan 1.37 ulp (all reals), sin 1.43 ulp
+# (|x| <= 5 pi / 4; the tyre's argument is C atan(.) <= C pi / 2, C < 2); see
+# tests/test_tire_fastmath.py.
+_ATAN_COEFFS = (
+    -0.333333331144683,
+    0.19999954628481048,
+    -0.1428414166180275,
+    0.1108964598080828,
+    -0.08938815907844887,
+    0.07051794125386182,
+    -0.049293450278652735,
+    0.02663056842581714,
+    -0.009316565525884404,
+    0.0015265718517347218,
+)
+_SIN_COEFFS = (
+    -0.16666666664146224,
+    0.0083333319128926,
+    -0.0001984009920260898,
+    2.7251086123088967e-06,
+)
+_COS_COEFFS = (
+    -0.4999999999994051,
+    0.041666666632349414,
+    -0.0013888884797232347,
+    2.4799798661717318e-05,
+    -2.7232566138062075e-07,
+)
+_PI_HI = np.float32(math.pi)
+_PI_LO = np.float32(math.pi - float(_PI_HI))
+_HALF_PI_HI = np.float32(math.pi / 2)
+_HALF_PI_LO = np.float32(math.pi / 2 - float(_HALF_PI_HI))
+
+
+def _horner(z: jax.Array, coeffs: tuple[float, ...]) -> jax.Array:
+    p = jnp.asarray(coeffs[-1], z.dtype)
+    for c in coeffs[-2::-1]:
+        p = p * z + c
+    return p
+
+
+def _lo(value: np.float32) -> jax.Array:
+    # XLA's simplifier folds (hi - a) + lo into (hi + lo) - a, which rounds lo away.
+    return jax.lax.optimization_barrier(jnp.float32(value))
+
+
+@jax.custom_jvp
+def atan_f32(x: jax.Array) -> jax.Array:
+    """``arctan`` of float32 ``x`` within 1.4 ulp, vectorisable (derivative exact)."""
+    a = jnp.abs(x)
+    big = a > 1.0
+    w = jnp.where(big, 1.0 / jnp.where(big, a, 1.0), a)  # in [0, 1]
+    z = w * w
+    r = w + w * (z * _horner(z, _ATAN_COEFFS))
+    r = jnp.where(big, (_HALF_PI_HI - r) + _lo(_HALF_PI_LO), r)
+    return jnp.where(x < 0.0, -r, r)
+
+
+@atan_f32.defjvp
+def _atan_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return atan_f32(x), dx / (1.0 + x * x)
+
+
+def _sin_cos_f32(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    # Octant reduction of |x| <= 5 pi / 4 to |w| <= pi / 4 around 0, pi / 2 or pi;
+    # each subtraction is exact (Sterbenz) where its result is used.
+    a = jnp.abs(x)
+    near = a <= np.float32(math.pi / 4)
+    far = a > np.float32(3 * math.pi / 4)
+    w = jnp.where(far, (_PI_HI - a) + _lo(_PI_LO), a)  # sin(pi - a), -cos(pi - a)
+    d = (_HALF_PI_HI - a) + _lo(_HALF_PI_LO)  # sin(a) = cos(d), cos(a) = sin(d)
+    w = jnp.where(near | far, w, d)
+    z = w * w
+    sin_w = w + w * (z * _horner(z, _SIN_COEFFS))
+    cos_w = 1.0 + z * _horner(z, _COS_COEFFS)
+    mid = ~(near | far)
+    sin_a = jnp.where(mid, cos_w, sin_w)
+    cos_a = jnp.where(mid, sin_w, jnp.where(far, -cos_w, cos_w))
+    return jnp.where(x < 0.0, -sin_a, sin_a), cos_a
+
+
+@jax.custom_jvp
+def sin_f32(x: jax.Array) -> jax.Array:
+    """``sin`` of float32 ``|x| <= 5 pi / 4`` within 1.5 ulp, vectorisable."""
+    return _sin_cos_f32(x)[0]
+
+
+@sin_f32.defjvp
+def _sin_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sin_cos_f32(x)
+    return s, c * dx
+
+
+@jax.custom_jvp
+def cos_f32(x: jax.Array) -> jax.Array:
+    """``cos`` of float32 ``|x| <= 5 pi / 4`` within 1.5 ulp, vectorisable."""
+    return _sin_cos_f32(x)[1]
+
+
+@cos_f32.defjvp
+def _cos_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sin_cos_f32(x)
+    return c, -s * dx
+
+
+def fast_atan(x: jax.Array) -> jax.Array:
+    """``arctan``: :func:`atan_f32` for float32, ``jnp.arctan`` otherwise."""
+    return atan_f32(x) if x.dtype == jnp.float32 else jnp.arctan(x)
+
+
+def fast_sin(x: jax.Array) -> jax.Array:
+    """``sin`` of ``|x| <= 5 pi / 4``: :func:`sin_f32` for float32, else ``jnp.sin``."""
+    return sin_f32(x) if x.dtype == jnp.float32 else jnp.sin(x)
+
+
+def fast_cos(x: jax.Array) -> jax.Array:
+    """``cos`` of ``|x| <= 5 pi / 4``: :func:`cos_f32` for float32, else ``jnp.cos``."""
+    return cos_f32(x) if x.dtype == jnp.float32 else jnp.cos(x)
 
 
 @pytree_dataclass
@@ -75,9 +204,7 @@ def shape(s: jax.Array, params: TireParams) -> jax.Array:
     """Dimensionless force ``f(s)`` of the combined slip ``s >= 0`` (capped)."""
     s = jnp.minimum(s, params.max_slip)
     Bs = params.B * s
-    f = jnp.sin(
-        params.C * jnp.arctan(Bs * (1.0 - params.E) + params.E * jnp.arctan(Bs))
-    )
+    f = fast_sin(params.C * fast_atan(Bs * (1.0 - params.E) + params.E * fast_atan(Bs)))
     return f * (1.0 + params.skid_factor * s)
 
 
