@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from a4wd_jax.pytree import pytree_dataclass
 
@@ -95,6 +96,51 @@ class GearboxState:
     engine_omega: jax.Array  # [rad/s] engine speed
 
 
+def interp(x: jax.Array, xp: jax.Array, fp: jax.Array) -> jax.Array:
+    """``jnp.interp(x, xp, fp)``, the same arithmetic, without a search loop or gather.
+
+    ``jnp.interp``'s binary search and table gathers are separate XLA kernels (a
+    loop of them inside every physics step); here the segment is found by comparing
+    ``x`` with every point and picked by selects, which fuse with the arithmetic.
+
+    Args:
+      x: [...] where to evaluate. xp: [K] increasing points. fp: [K] values there.
+
+    Returns:
+      [...] the piecewise-linear interpolation, ``fp[0]`` / ``fp[-1]`` outside.
+    """
+    K = xp.shape[-1]
+    # searchsorted(xp, x, side="right") clipped to [1, K - 1], minus one.
+    count = jnp.zeros(x.shape, jnp.int32)
+    for k in range(K):
+        count = count + (xp[k] <= x).astype(jnp.int32)
+    lo = jnp.clip(count, 1, K - 1) - 1
+    dx = xp[1:] - xp[:-1]
+    df = fp[1:] - fp[:-1]
+    x0, f0 = pick(xp[:-1], lo), pick(fp[:-1], lo)
+    dx, df = pick(dx, lo), pick(df, lo)
+    eps = np.spacing(np.finfo(xp.dtype).eps)
+    dx0 = jnp.abs(dx) <= eps
+    f = jnp.where(dx0, f0, f0 + ((x - x0) / jnp.where(dx0, 1, dx)) * df)
+    f = jnp.where(x < xp[0], fp[0], f)
+    return jnp.where(x > xp[-1], fp[-1], f)
+
+
+def pick(table: jax.Array, index: jax.Array) -> jax.Array:
+    """``table[..., index]`` by a chain of selects (exact; fuses, unlike a gather).
+
+    Args:
+      table: [..., K] values (leading axes broadcast against ``index``).
+      index: [...] int in [0, K); out of range gives ``table[..., 0]``.
+    """
+    out = jnp.broadcast_to(
+        table[..., 0], jnp.broadcast_shapes(index.shape, table.shape[:-1])
+    )
+    for k in range(1, table.shape[-1]):
+        out = jnp.where(index == k, table[..., k], out)
+    return out
+
+
 def motor_torque_limit(omega: jax.Array, motors: WheelMotors) -> jax.Array:
     """Available motor torque at the wheel speed: ``min(T_peak, P_peak / |omega|)``.
 
@@ -111,7 +157,7 @@ def motor_torque_limit(omega: jax.Array, motors: WheelMotors) -> jax.Array:
 
 def full_throttle_torque(omega_e: jax.Array, engine: Engine) -> jax.Array:
     """Piecewise-linear torque table (TORCS ``SimEngineUpdateTq``)."""
-    return jnp.interp(omega_e, engine.omega_table, engine.torque_table)
+    return interp(omega_e, engine.omega_table, engine.torque_table)
 
 
 def engine_torque(omega_e: jax.Array, throttle: jax.Array, engine: Engine) -> jax.Array:
@@ -173,9 +219,14 @@ def shift(
     )
     current = jnp.arange(G.shape[0]) == state.gear
     candidates = jnp.where(below | current, torques, -1.0)
-    best = jnp.argmax(candidates).astype(state.gear.dtype)
-    gain_needed = torques[state.gear] * (1.0 + train.gearbox.hysteresis)
-    change = (best != state.gear) & (candidates[best] > gain_needed)
+    # argmax (the first of equal maxima) as a chain of selects, which fuses.
+    best, best_torque = jnp.zeros_like(state.gear), candidates[..., 0]
+    for g in range(1, G.shape[-1]):
+        better = candidates[..., g] > best_torque
+        best = jnp.where(better, g, best)
+        best_torque = jnp.where(better, candidates[..., g], best_torque)
+    gain_needed = pick(torques, state.gear) * (1.0 + train.gearbox.hysteresis)
+    change = (best != state.gear) & (best_torque > gain_needed)
     change = change & (state.shift_timer <= 0.0)
     timer = jnp.where(
         change, train.gearbox.shift_time, jnp.maximum(state.shift_timer - dt, 0.0)
@@ -185,13 +236,13 @@ def shift(
 
 def overall_ratio(state: GearboxState, train: EngineDrivetrain) -> jax.Array:
     """Engine speed / mean wheel speed in the current gear."""
-    return train.gearbox.ratios[state.gear] * train.gearbox.final_drive
+    return pick(train.gearbox.ratios, state.gear) * train.gearbox.final_drive
 
 
 def driveline_inertia(state: GearboxState, train: EngineDrivetrain) -> jax.Array:
     """Gear inertia reflected to each of the four wheels (TORCS: I_gear G^2 shared)."""
     G = overall_ratio(state, train)
-    return train.gearbox.inertia[state.gear] * G * G / 4.0
+    return pick(train.gearbox.inertia, state.gear) * G * G / 4.0
 
 
 def central_front_share(
