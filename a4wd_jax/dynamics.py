@@ -28,6 +28,13 @@ Integration:
   and the stiff low-speed body modes stay stable with explicit body integration;
 * the body is integrated by semi-implicit Euler as in TORCS (velocity first, then the
   position with the new velocity), with the car-frame velocity rotated exactly.
+
+Speed (issue 11): in float32 the sines, cosines and arctangents are the vectorisable
+polynomials of :mod:`a4wd_jax.tire` (within 1.5 ulp; XLA's CPU versions are scalar
+library calls), the steering needs five of them per car instead of 16 plus four
+tangents, sums over the wheels are written out, and the passive car's table lookups
+fuse (:func:`a4wd_jax.powertrain.interp`, :func:`a4wd_jax.powertrain.pick`). Float64
+runs the library functions.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import jax.numpy as jnp
 
 from a4wd_jax import powertrain as pt
 from a4wd_jax.pytree import pytree_dataclass
-from a4wd_jax.tire import TireParams, force_per_slip
+from a4wd_jax.tire import TireParams, fast_atan, fast_cos, fast_sin, force_per_slip
 
 DT = 0.002  # [s] physics step (TORCS RCM_MAX_DT_SIMU)
 G = 9.80665  # [m/s^2] TORCS's gravity
@@ -213,34 +220,38 @@ def _slip_angle(v_t: jax.Array, v_n: jax.Array) -> jax.Array:
     return jnp.where(moving, jnp.arctan2(jnp.where(moving, v_n, 0.0), safe_t), 0.0)
 
 
-def _drive(
-    params: VehicleParams, state: VehicleState, controls: jax.Array, dt: float
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, dict, jax.Array]:
-    """Drive torque, brake torque, wheel inertia, drivetrain state and info (4,)."""
-    if not is_passive(params):
-        torque = controls[1:5]
-        drive = jnp.maximum(torque, 0.0) * pt.motor_torque_limit(
-            state.wheel_omega, params.powertrain
-        )
-        brake = jnp.maximum(-torque, 0.0) * params.brake_torque
-        slip_limit = jnp.zeros(2)
-        return drive, brake, params.wheel_inertia, state.powertrain, {}, slip_limit
+def _motor_drive(
+    params: VehicleParams, state: VehicleState, controls: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, pt.MotorState, dict, jax.Array]:
+    """Active car: per-wheel motor torque (action > 0) or brake torque (< 0)."""
+    torque = controls[1:5]
+    drive = jnp.maximum(torque, 0.0) * pt.motor_torque_limit(
+        state.wheel_omega, params.powertrain
+    )
+    brake = jnp.maximum(-torque, 0.0) * params.brake_torque
+    return drive, brake, params.wheel_inertia, state.powertrain, {}, jnp.zeros(2)
 
+
+def _engine_drive(
+    params: VehicleParams, state: VehicleState, controls: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array, jax.Array, pt.GearboxState, dict, jax.Array]:
+    """Passive car: gear choice, engine torque, coupler and differential split."""
     train = params.powertrain
     pedal = controls[1]
     omega = state.wheel_omega
-    gbox = pt.shift(state.powertrain, jnp.mean(omega), train, dt)
+    omega_mean = _sum4(omega) / 4.0
+    gbox = pt.shift(state.powertrain, omega_mean, train, dt)
     ratio = pt.overall_ratio(gbox, train)
-    omega_e = jnp.maximum(jnp.mean(omega) * ratio, train.engine.omega_idle)
+    omega_e = jnp.maximum(omega_mean * ratio, train.engine.omega_idle)
     T_e = pt.engine_torque(omega_e, jnp.maximum(pedal, 0.0), train.engine)
     D = jnp.where(gbox.shift_timer > 0.0, 0.0, T_e * ratio)
     front = pt.central_front_share(
-        jnp.mean(omega[:2]), jnp.mean(omega[2:]), train.differentials
+        (omega[0] + omega[1]) / 2.0, (omega[2] + omega[3]) / 2.0, train.differentials
     )
     axle = jnp.stack([D * front, D * (1.0 - front)])
     drive = jnp.repeat(axle / 2.0, 2)
     brake = jnp.maximum(-pedal, 0.0) * params.brake_torque
-    inertia = params.wheel_inertia / train.gearbox.efficiency[gbox.gear]
+    inertia = params.wheel_inertia / pt.pick(train.gearbox.efficiency, gbox.gear)
     inertia = inertia + pt.driveline_inertia(gbox, train)
     gbox = gbox.replace(engine_omega=omega_e)
     info = {
@@ -249,6 +260,199 @@ def _drive(
     }
     slip_limit = pt.lsd_slip_limit(axle, train.differentials)
     return drive, brake, inertia, gbox, info, slip_limit
+
+
+def _drive(
+    params: VehicleParams, state: VehicleState, controls: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, dict, jax.Array]:
+    """Drive torque, brake torque, wheel inertia, drivetrain state and info (4,)."""
+    if is_passive(params):
+        return _engine_drive(params, state, controls, dt)
+    return _motor_drive(params, state, controls)
+
+
+def steering(params: VehicleParams, steer: jax.Array, command: jax.Array, dt: float):
+    """The road-wheel steering angle after a step, rate-limited towards the command.
+
+    Args:
+      params: the car. steer: [rad] the angle before the step.
+      command: [-1, 1] the steering action (+1 full left). dt: [s] step length.
+
+    Returns:
+      [rad] ``steer + clip(command steer_lock - steer, +-steer_rate dt)`` (TORCS
+      ``steer.cpp``).
+    """
+    max_move = params.steer_rate * dt
+    return steer + jnp.clip(command * params.steer_lock - steer, -max_move, max_move)
+
+
+def wheel_steer_trig(
+    steer: jax.Array, params: VehicleParams
+) -> tuple[jax.Array, jax.Array]:
+    """``cos`` and ``sin`` (4,) of :func:`wheel_steer_angles`, from five per car.
+
+    The same angles: the inner front wheel at ``steer``, the outer at
+    ``steer + a (atan(L t / (L + T |t|)) - steer)`` with ``t = tan(steer) = sin / cos``,
+    the rear ones at 0 (cos 1, sin 0); which front wheel is the inner one is decided
+    as there, by max / min of the two angles. ``|steer| <= 5 pi / 4`` (the fast
+    sine and cosine; a steering lock is below pi / 2).
+    """
+    L = jnp.mean(params.wheel_x[:2]) - jnp.mean(params.wheel_x[2:])
+    T = params.wheel_y[0] - params.wheel_y[1]
+    cos_s, sin_s = fast_cos(steer), fast_sin(steer)
+    t = sin_s / cos_s
+    outer = fast_atan(L * t / (L + T * jnp.abs(t)))
+    outer = steer + params.ackermann * (outer - steer)
+    cos_o, sin_o = fast_cos(outer), fast_sin(outer)
+    # Turning left (steer > 0) the left wheel is inner: left = max, right = min.
+    left_inner = steer >= outer
+    one, zero = jnp.ones_like(steer), jnp.zeros_like(steer)
+    cos_d = jnp.stack(
+        [jnp.where(left_inner, cos_s, cos_o), jnp.where(left_inner, cos_o, cos_s)]
+    )
+    sin_d = jnp.stack(
+        [jnp.where(left_inner, sin_s, sin_o), jnp.where(left_inner, sin_o, sin_s)]
+    )
+    return (
+        jnp.concatenate([cos_d, jnp.stack([one, one])]),
+        jnp.concatenate([sin_d, jnp.stack([zero, zero])]),
+    )
+
+
+def _sum4(v: jax.Array) -> jax.Array:
+    # Over the wheel axis as three adds: XLA's CPU reduction of a minor axis of 4
+    # is a library call per reduction.
+    return (v[..., 0] + v[..., 1]) + (v[..., 2] + v[..., 3])
+
+
+def wheel_velocities(
+    params: VehicleParams, vx, vy, r, cos_d: jax.Array, sin_d: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Hub velocities (4,) along (``v_t``) and across (``v_n``) each wheel's heading.
+
+    Args:
+      params: the car. vx, vy: [m/s] CG velocity, car frame. r: [rad/s] yaw rate.
+      cos_d, sin_d: (4,) of the road-wheel angles.
+    """
+    u = vx - r * params.wheel_y
+    w = vy + r * params.wheel_x
+    return u * cos_d + w * sin_d, -u * sin_d + w * cos_d
+
+
+def wheel_slips(
+    params: VehicleParams, v_t: jax.Array, v_n: jax.Array, omega: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Regularised slips (4,): ``kappa``, ``sigma_y`` and ``1 / sqrt(v_t^2 + v_reg^2)``.
+
+    ``kappa = (omega R - v_t) / sqrt(v_t^2 + v_reg^2)``, ``sigma_y = v_n /
+    sqrt(v_t^2 + v_n^2 + v_reg^2)``: finite at standstill and sliding sideways.
+    """
+    v_reg2 = params.slip_speed * params.slip_speed
+    inv_den = jax.lax.rsqrt(v_t * v_t + v_reg2)
+    sigma_y = v_n * jax.lax.rsqrt(v_t * v_t + v_n * v_n + v_reg2)
+    kappa = (omega * params.wheel_radius - v_t) * inv_den
+    return kappa, sigma_y, inv_den
+
+
+def wheel_spin(
+    params: VehicleParams,
+    omega: jax.Array,
+    torques: tuple[jax.Array, jax.Array, jax.Array],
+    tyre: tuple[jax.Array, jax.Array, jax.Array],
+    dt: float,
+) -> jax.Array:
+    """Wheel spin (4,) after the step: linearly implicit, with a Coulomb brake.
+
+    ``(I + dt R k) w' = I w + dt (T_d - R F_t(w) + R k w) - dt T_b sign(w')``,
+    solved exactly by a soft threshold. ``k`` is the tyre's secant stiffness in the
+    wheel speed, ``(F / s) R / v``: positive, at least the tangent stiffness where the
+    tyre curve rises, and costing nothing extra. Any ``k > 0`` leaves the equilibria
+    exact (``T_d - T_b = R F_t``), so it only sets how the spin transient is damped.
+
+    Args:
+      params: the car. omega: (4,) rad/s before the step.
+      torques: (drive, brake, inertia), (4,) each: N m, N m, kg m^2.
+      tyre: (per_slip, F_t, inv_den), (4,) each: the tyre's ``F / s`` (N), its
+        longitudinal force (N) and ``1 / sqrt(v_t^2 + v_reg^2)`` (s/m).
+      dt: [s] step length.
+    """
+    drive, brake, inertia = torques
+    per_slip, F_t, inv_den = tyre
+    R = params.wheel_radius
+    k = per_slip * R * inv_den
+    lhs = inertia + dt * R * k
+    z = inertia * omega + dt * (drive - R * F_t + R * k * omega)
+    return jnp.sign(z) * jnp.maximum(jnp.abs(z) - dt * brake, 0.0) / lhs
+
+
+def body_forces(
+    params: VehicleParams,
+    surface: Surface,
+    vx,
+    vy,
+    F_z: jax.Array,
+    wheel_forces: tuple[jax.Array, jax.Array, jax.Array, jax.Array],
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Force (N) and yaw moment (N m) on the body, car frame: tyres, aero, rolling.
+
+    Args:
+      params: the car. surface: the ground. vx, vy: [m/s] CG velocity.
+      F_z: (4,) N normal loads. wheel_forces: (F_t, F_n, cos_d, sin_d), (4,) each:
+        the tyre forces in each wheel's frame and its steering angle's cos, sin.
+
+    Returns:
+      (Fx, Fy, Mz).
+    """
+    F_t, F_n, cos_d, sin_d = wheel_forces
+    fx_w = F_t * cos_d - F_n * sin_d
+    fy_w = F_t * sin_d + F_n * cos_d
+    rolling = _sum4(F_z * surface.rolling_resistance)
+    rolling = rolling * jax.lax.rsqrt(vx * vx + vy * vy + _ROLLING_SPEED**2)
+    Fx = _sum4(fx_w) - params.drag_coefficient * vx * jnp.abs(vx) - rolling * vx
+    Fy = _sum4(fy_w) - rolling * vy
+    Mz = _sum4(params.wheel_x * fy_w - params.wheel_y * fx_w)
+    return Fx, Fy, Mz
+
+
+def integrate_body(
+    params: VehicleParams, state: VehicleState, ax, ay, Mz, dt: float
+) -> dict[str, jax.Array]:
+    """Semi-implicit Euler of the body (TORCS ``car.cpp``), velocity rotated exactly.
+
+    World velocity after the step = Rot(yaw) (v + a dt); car-frame velocity after it
+    = Rot(-r' dt) (v + a dt); the position moves with the world velocity.
+
+    Returns:
+      ``x, y, yaw`` (wrapped to [-pi, pi)), ``vx, vy, yaw_rate`` after the step.
+    """
+    vx, vy, r = state.vx, state.vy, state.yaw_rate
+    r_new = r + dt * Mz / params.yaw_inertia
+    vx1 = vx + dt * ax
+    vy1 = vy + dt * ay
+    # The fast sine and cosine hold for |angle| <= 5 pi / 4: a yaw handed in outside
+    # [-pi, pi) is wrapped first (the step keeps it inside).
+    yaw0 = state.yaw
+    yaw0 = jnp.where(
+        jnp.abs(yaw0) > jnp.pi, yaw0 - 2 * jnp.pi * jnp.round(yaw0 / (2 * jnp.pi)), yaw0
+    )
+    cos_y, sin_y = fast_cos(yaw0), fast_sin(yaw0)
+    turn = r_new * dt
+    # |turn| < 0.02 rad for any yaw rate a car reaches: the 4th-order series is exact
+    # in float32 and saves two transcendentals per step.
+    turn2 = turn * turn
+    cos_t = 1.0 - turn2 * (0.5 - turn2 / 24.0)
+    sin_t = turn * (1.0 - turn2 / 6.0)
+    yaw = state.yaw + turn
+    yaw = jnp.where(yaw >= jnp.pi, yaw - 2 * jnp.pi, yaw)
+    yaw = jnp.where(yaw < -jnp.pi, yaw + 2 * jnp.pi, yaw)
+    return {
+        "x": state.x + dt * (vx1 * cos_y - vy1 * sin_y),
+        "y": state.y + dt * (vx1 * sin_y + vy1 * cos_y),
+        "yaw": yaw,
+        "vx": vx1 * cos_t + vy1 * sin_t,
+        "vy": -vx1 * sin_t + vy1 * cos_t,
+        "yaw_rate": r_new,
+    }
 
 
 def step(
@@ -280,29 +484,15 @@ def step(
     surface = params.road if surface is None else surface
     controls = jnp.clip(controls, -1.0, 1.0)
     R = params.wheel_radius
-    vx, vy, r = state.vx, state.vy, state.yaw_rate
-
-    # Steering: rate-limited towards the command (TORCS steer.cpp).
-    max_move = params.steer_rate * dt
-    steer = state.steer + jnp.clip(
-        controls[0] * params.steer_lock - state.steer, -max_move, max_move
-    )
-    delta = wheel_steer_angles(steer, params)
-    cos_d, sin_d = jnp.cos(delta), jnp.sin(delta)
-
-    # Hub velocities in the car frame, then along / across each wheel's heading.
-    u = vx - r * params.wheel_y
-    w = vy + r * params.wheel_x
-    v_t = u * cos_d + w * sin_d
-    v_n = -u * sin_d + w * cos_d
-
-    F_z = wheel_loads(params, vx, state.ax, state.ay)
-    v_reg2 = params.slip_speed * params.slip_speed
-    inv_den = jax.lax.rsqrt(v_t * v_t + v_reg2)
-    sigma_y = v_n * jax.lax.rsqrt(v_t * v_t + v_n * v_n + v_reg2)
-
     omega = state.wheel_omega
-    kappa = (omega * R - v_t) * inv_den
+
+    steer = steering(params, state.steer, controls[0], dt)
+    cos_d, sin_d = wheel_steer_trig(steer, params)
+    v_t, v_n = wheel_velocities(
+        params, state.vx, state.vy, state.yaw_rate, cos_d, sin_d
+    )
+    F_z = wheel_loads(params, state.vx, state.ax, state.ay)
+    kappa, sigma_y, inv_den = wheel_slips(params, v_t, v_n, omega)
     per_slip = force_per_slip(kappa, sigma_y, F_z, surface.friction, params.tire)
     F_t = per_slip * kappa
     F_n = -per_slip * sigma_y
@@ -310,54 +500,20 @@ def step(
     drive, brake, inertia, drive_state, drive_info, slip_limit = _drive(
         params, state, controls, dt
     )
-
-    # Linearly implicit wheel spin with Coulomb brake:
-    #   (I + dt R k) w' = I w + dt (T_d - R F_t(w) + R k w) - dt T_b sign(w')
-    # solved exactly by a soft threshold. k is the tyre's secant stiffness in the wheel
-    # speed, (F / s) R / v: positive, at least the tangent stiffness where the tyre
-    # curve rises, and costing nothing extra. Any k > 0 leaves the equilibria exact
-    # (T_d - T_b = R F_t), so it only sets how the spin transient is damped.
-    k = per_slip * R * inv_den
-    lhs = inertia + dt * R * k
-    z = inertia * omega + dt * (drive - R * F_t + R * k * omega)
-    omega_new = jnp.sign(z) * jnp.maximum(jnp.abs(z) - dt * brake, 0.0) / lhs
+    omega_new = wheel_spin(
+        params, omega, (drive, brake, inertia), (per_slip, F_t, inv_den), dt
+    )
     if is_passive(params):
         omega_new = pt.lsd_speed_pull(omega_new, slip_limit)
 
-    # Body forces in the car frame.
-    fx_w = F_t * cos_d - F_n * sin_d
-    fy_w = F_t * sin_d + F_n * cos_d
-    rolling = jnp.sum(F_z * surface.rolling_resistance)
-    rolling = rolling * jax.lax.rsqrt(vx * vx + vy * vy + _ROLLING_SPEED**2)
-    Fx = jnp.sum(fx_w) - params.drag_coefficient * vx * jnp.abs(vx) - rolling * vx
-    Fy = jnp.sum(fy_w) - rolling * vy
-    Mz = jnp.sum(params.wheel_x * fy_w - params.wheel_y * fx_w)
+    Fx, Fy, Mz = body_forces(
+        params, surface, state.vx, state.vy, F_z, (F_t, F_n, cos_d, sin_d)
+    )
     ax = Fx / params.mass
     ay = Fy / params.mass
-
-    # Semi-implicit Euler (TORCS car.cpp), the velocity rotated exactly with the car:
-    # world velocity after the step = Rot(yaw) (v + a dt); car-frame velocity after it
-    # = Rot(-r' dt) (v + a dt).
-    r_new = r + dt * Mz / params.yaw_inertia
-    vx1 = vx + dt * ax
-    vy1 = vy + dt * ay
-    cos_y, sin_y = jnp.cos(state.yaw), jnp.sin(state.yaw)
-    turn = r_new * dt
-    # |turn| < 0.02 rad for any yaw rate a car reaches: the 4th-order series is exact
-    # in float32 and saves two transcendentals per step.
-    turn2 = turn * turn
-    cos_t = 1.0 - turn2 * (0.5 - turn2 / 24.0)
-    sin_t = turn * (1.0 - turn2 / 6.0)
-    yaw = state.yaw + turn
-    yaw = jnp.where(yaw >= jnp.pi, yaw - 2 * jnp.pi, yaw)
-    yaw = jnp.where(yaw < -jnp.pi, yaw + 2 * jnp.pi, yaw)
+    body = integrate_body(params, state, ax, ay, Mz, dt)
     new = VehicleState(
-        x=state.x + dt * (vx1 * cos_y - vy1 * sin_y),
-        y=state.y + dt * (vx1 * sin_y + vy1 * cos_y),
-        yaw=yaw,
-        vx=vx1 * cos_t + vy1 * sin_t,
-        vy=-vx1 * sin_t + vy1 * cos_t,
-        yaw_rate=r_new,
+        **body,
         wheel_omega=omega_new,
         steer=steer,
         ax=ax,
@@ -368,7 +524,7 @@ def step(
         "vx": new.vx,
         "vy": new.vy,
         "speed": jnp.sqrt(new.vx * new.vx + new.vy * new.vy),
-        "yaw_rate": r_new,
+        "yaw_rate": new.yaw_rate,
         "ax": ax,
         "ay": ay,
         "steer": steer,
