@@ -36,7 +36,9 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
    (|track_pos| > 1.2) ends its episode. A larger ``window``, up to half the track,
    removes the assumption at a proportional cost (and gives up the figure-eight).
 3. Every ray is tested against the boxes (a slab test), and the ``candidates`` boxes
-   that it enters first are tested exactly, segment by segment. A crossing in any other
+   that it enters first (4: with 3, about 1 ray in 6,000 of cars on brondehach's road
+   was left uncertified, some reading 300 m where the edge was 70 m away; with 4, none
+   in the tests' grids) are tested exactly, segment by segment. A crossing in any other
    chunk lies beyond where the ray entered that chunk's box, so the answer is exact
    whenever the nearest exact crossing comes before the next box entry;
    `scan_checked` reports that condition per ray, and the tests assert it.
@@ -128,7 +130,7 @@ def scan_checked(
     s_hint,
     window: int = WINDOW,
     chunk: int = 32,
-    candidates: int = 3,
+    candidates: int = 4,
 ):
     """`scan` plus, per ray, whether the answer is certified exact (see module doc).
 
@@ -236,7 +238,7 @@ def scan(
     s_hint,
     window: int = WINDOW,
     chunk: int = 32,
-    candidates: int = 3,
+    candidates: int = 4,
 ):
     """Distances from the CG to the first road edge along the 17 lidar rays.
 

@@ -9,6 +9,7 @@ import pytest
 
 from a4wd_jax import lidar as li
 from a4wd_jax import track as tk
+from tests.conftest import shared_file
 from tests.test_track import WHEEL_2
 
 SCAN = jax.jit(jax.vmap(li.scan_checked, in_axes=(None, 0, 0, 0, 0)))
@@ -221,3 +222,111 @@ def test_wheel_2_crossing_does_not_block_the_rays():
     trk = tk.load(WHEEL_2)
     blocked = _check_crossing(trk, [-60.0, -15.0, 0.0, 10.0], [-4.0, 0.0, 4.0], seed=9)
     assert blocked > 10
+
+
+# ------------------------------------------------------------------------------------
+# Within a millimetre of a brute force on dense grids of poses
+
+# The pose is float32 (as in the env): the ray's direction yaw + angle is known to
+# about 2 ulp of pi (2.4e-7 rad), and a hit at distance t on an edge met at incidence
+# theta moves by t cot(theta) per radian of direction. So the brute force (float64, on
+# the float32 pose and edges) and the scan may differ by that much beyond 1 mm; for
+# rays that graze an edge (cot large) it is the input's own uncertainty.
+DIRECTION_ULP = 2.4e-7  # [rad]
+
+
+def brute_hits(trk, x, y, yaw, keep=None):
+    """Per ray, (distance capped at 300, sin of the incidence at the hit), float64."""
+    xl, yl, xr, yr = (np.asarray(a, np.float64) for a in tk.edges(trk))
+    a = np.concatenate([np.stack([xl, yl], 1), np.stack([xr, yr], 1)])
+    b = np.concatenate([np.roll(a[: len(xl)], -1, 0), np.roll(a[len(xl) :], -1, 0)])
+    if keep is not None:
+        a, b = a[np.tile(keep, 2)], b[np.tile(keep, 2)]
+    e, w = b - a, a - np.array([x, y])
+    ang = yaw + li.RAY_ANGLES
+    r = np.stack([np.cos(ang), np.sin(ang)], 1)[:, None, :]  # [17, 1, 2]
+    den = r[..., 0] * e[:, 1] - r[..., 1] * e[:, 0]
+    with np.errstate(all="ignore"):
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+        lam = (w[:, 0] * r[..., 1] - w[:, 1] * r[..., 0]) / den
+    ok = (np.abs(den) > 1e-12) & (t >= 0) & (lam >= 0) & (lam <= 1)
+    t = np.where(ok, t, np.inf)
+    j = t.argmin(1)
+    dist = np.minimum(t[np.arange(17), j], 300.0)
+    sin = np.abs(den[np.arange(17), j]) / np.linalg.norm(e[j], axis=1)
+    return dist, np.where(dist < 300.0, sin, 1.0)
+
+
+def grid_poses(trk, s0, track_pos, yaw_offsets):
+    """Cars at arc lengths s0 and track positions (1 = the left edge), each yaw."""
+    s0, tp, dy = (a.ravel() for a in np.meshgrid(s0, track_pos, yaw_offsets))
+    s0 = s0 % float(trk.length)
+    wl = np.asarray(tk.interp(trk, trk.width_left, s0))
+    wr = np.asarray(tk.interp(trk, trk.width_right, s0))
+    d0 = np.where(tp > 0, tp * wl, tp * wr)
+    h = np.asarray(tk.interp(trk, trk.heading, s0))
+    x = np.asarray(tk.interp(trk, trk.x, s0)) - np.sin(h) * d0
+    y = np.asarray(tk.interp(trk, trk.y, s0)) + np.cos(h) * d0
+    f32 = [np.asarray(a, np.float32) for a in (x, y, h + dy)]
+    s, _, _ = PROJECT(trk, *f32[:2], jnp.asarray(s0, jnp.float32))
+    return (*f32, np.asarray(s))
+
+
+def check_grid(trk, poses, window=li.WINDOW):
+    x, y, yaw, s = poses
+    dist, ok = SCAN(trk, x, y, yaw, s)
+    dist, ok = np.asarray(dist, np.float64), np.asarray(ok)
+    i0 = np.floor(np.mod(s, float(trk.length)) / float(trk.spacing)).astype(int) % trk.n
+    long = grazing = 0
+    for k in range(len(x)):
+        keep = None
+        if 2 * window + 1 < trk.n:  # the segments the scan may meet (module doc, 2.)
+            lag = (np.arange(trk.n) - i0[k]) % trk.n
+            keep = (lag <= window) | (lag >= trk.n - window)
+        want, sin = brute_hits(trk, *(float(v) for v in (x[k], y[k], yaw[k])), keep)
+        cot = np.sqrt(np.maximum(1.0 - sin**2, 0.0)) / np.maximum(sin, 1e-9)
+        tol = 1e-3 + DIRECTION_ULP * want * cot
+        bad = np.abs(dist[k] - want) > tol
+        assert not bad.any(), (
+            k,
+            x[k],
+            y[k],
+            yaw[k],
+            s[k],
+            dist[k][bad],
+            want[bad],
+            ok[k][bad],
+        )
+        long += np.sum((want > 200.0) & (want < 300.0))
+        grazing += np.sum(sin < 0.05)
+    return long, grazing, int((~ok).sum())
+
+
+def test_dense_grid_on_brondehach_within_a_millimetre():
+    trk = tk.load("brondehach")
+    # Every 59 m round the lap and densely across s = 0; across the road, next to its
+    # edges (a car exactly on an edge is a tie) and beyond them to the off-track limit
+    # (|track_pos| 1.2); along the road, turned, backwards.
+    s0 = np.arange(0.0, float(trk.length), 59.0)
+    s0 = np.concatenate([s0, np.arange(-6.0, 7.0, 1.5)])
+    tp = np.array([-1.2, -0.99, -0.5, 0.0, 0.98, 1.2])
+    dy = np.array([0.0, 0.05, -0.25, 0.6, math.pi])
+    long, grazing, _ = check_grid(trk, grid_poses(trk, s0, tp, dy))
+    assert long > 300 and grazing > 300  # the grid has long rays and grazing rays
+
+
+def test_dense_grid_on_a_tumftm_polyline_track_within_a_millimetre():
+    trk = tk.load(shared_file("tumftm", "BrandsHatch.csv"))
+    s0 = np.arange(0.0, float(trk.length), 47.0)
+    tp = np.array([-1.2, -0.5, 0.0, 0.6, 1.1])
+    dy = np.array([0.0, -0.12, 0.4, math.pi - 0.1])
+    long, grazing, _ = check_grid(trk, grid_poses(trk, s0, tp, dy))
+    assert long > 50 and grazing > 50
+
+
+def test_dense_grid_on_the_figure_eight_within_a_millimetre():
+    trk = figure_eight()
+    s0 = np.arange(0.0, float(trk.length), 23.0)
+    tp = np.array([-1.2, -0.6, 0.0, 0.7, 1.2])
+    dy = np.array([0.0, 0.3, -0.7, math.pi])
+    check_grid(trk, grid_poses(trk, s0, tp, dy))
