@@ -1,0 +1,751 @@
+"""References beside the agents (SPEC §7, issue 12): g-g-v envelopes and the QSS lap.
+
+**Envelope.** For each car, at each speed and lateral acceleration, the largest
+driving and braking longitudinal acceleration that the car's own model
+(:mod:`a4wd_jax.dynamics`: tyres, load transfer, aero, powertrain) holds in a
+quasi-steady state. Each point is a trim problem over the body slip ``beta``, the
+road-wheel steering angle, the four wheel slips and (pedal cars) the pedal, with the
+passive car's gear enumerated:
+
+* the body moves at speed ``v`` with velocity ``v (cos beta, sin beta)`` in the car
+  frame and yaw rate ``r = a_n / v`` (the path turns with the body: ``beta``
+  constant); the accelerations along (``a_t``) and across (``a_n``) the path are the
+  model's body forces over the mass, rotated by ``beta``;
+* yaw acceleration 0 (``Mz = 0``);
+* the normal loads are the model's quasi-static loads at the trim's own body
+  accelerations (a fixed point, iterated);
+* each wheel spins in equilibrium with its torque: ``T_drive - T_brake = R F_x + I
+  omega a_t / v`` (the wheel-inertia term keeps the slips constant while the speed
+  changes: zero at ``a_t = 0``);
+* each wheel's torque is one the powertrain can give at that wheel speed: any torque
+  in ``[-T_brake,max, T_motor(omega)]`` per wheel for the active car; one pedal for
+  all four (``p T_motor(omega_i)`` or ``-p T_brake,i``) for the fixed split; for the
+  passive car the engine's torque at the gear's engine speed, the viscous coupler's
+  front share, the differentials open (equal torques on an axle, speed ratio within
+  the limited-slip limit) and the Coulomb brakes at ``-p T_brake``; its gear is
+  enumerated, keeping only a gear the automatic gearbox would hold;
+* every combined slip stays on the tyre's rising branch (below the peak of
+  :func:`a4wd_jax.tire.shape`), where a wheel's equilibrium under a fixed torque is
+  stable.
+
+The problems are solved by SQP (``scipy.optimize.minimize``, SLSQP) on values and
+Jacobians from ``jax.jacfwd`` of the model's own functions, in float64, with several
+starts (the neighbouring solution on the grid and two fresh ones). The lateral limit
+``a_y,max(v)`` is the largest ``a_n`` held at ``a_t >= 0`` (steady cornering at
+constant speed); the diagram at each speed spans ``0 <= a_y <= a_y,max(v)`` (the car
+is symmetric: ``a_x`` limits at ``-a_y`` are those at ``a_y``).
+
+**QSS lap.** The forward-backward speed profile along a path of given curvature:
+the lateral speed limit ``v^2 |kappa| = a_y,max(v)``, then a forward pass with the
+envelope's driving limit and a backward pass with its braking limit, both at
+``a_y = v^2 kappa``; the standing start from 0 m/s, the flying lap periodic.
+
+It is a reference, not a strict bound: it ignores transients, yaw dynamics, gear
+shifts' torque cuts and the steering rate.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pathlib
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import minimize
+
+from a4wd_jax import cars, dynamics, tire
+from a4wd_jax import powertrain as pt
+
+ENVELOPE_VERSION = 1  # bump when the trim problem changes: part of the cache key
+SPEEDS = tuple(float(v) for v in [1.0, *range(5, 90, 5)])  # [m/s] 1 stands for 0
+N_LATERAL = 8  # lateral-acceleration fractions per speed (full grid)
+_BOUND_BETA = 0.35  # [rad] body-slip search range
+_MAX_KAPPA = 0.6
+
+
+def _f64(tree):
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def peak_slip(params: dynamics.VehicleParams) -> float:
+    """Combined slip at the peak of the tyre's force curve (from the model's shape)."""
+    with jax.enable_x64(True):
+        s = jnp.linspace(1e-3, 1.5, 150001, dtype=jnp.float64)
+        f = tire.shape(s, _f64(params.tire))
+        return float(s[jnp.argmax(f)])
+
+
+# -- the trim residuals ------------------------------------------------------------
+# x = (beta, delta, kappa_FL, kappa_FR, kappa_RL, kappa_RR, pedal, a_n)
+_N_X = 8
+
+
+def _trim_quantities(params, name, gear, v, s_peak, x):
+    """Everything the trim problems need, as one vector (its Jacobian by jacfwd).
+
+    Returns [a_t, a_n_model - a_n, Mz / (m l), torque residuals (4) or 0, torque
+    margins (8), slip margins (4), LSD margins (2), omega (4), omega_e, gear_ok].
+    """
+    beta, delta, kappa, pedal, a_n = x[0], x[1], x[2:6], x[6], x[7]
+    road = params.road
+    m = params.mass
+    r_w = params.wheel_radius
+    vx, vy = v * jnp.cos(beta), v * jnp.sin(beta)
+    r = a_n / v
+    cos_d, sin_d = dynamics.wheel_steer_trig(delta, params)
+    v_t, v_n = dynamics.wheel_velocities(params, vx, vy, r, cos_d, sin_d)
+    v_reg2 = params.slip_speed**2
+    omega = (v_t + kappa * jnp.sqrt(v_t * v_t + v_reg2)) / r_w
+    sigma_y = v_n / jnp.sqrt(v_t * v_t + v_n * v_n + v_reg2)
+    ax_c, ay_c = jnp.zeros_like(v), a_n
+    for _ in range(8):  # loads at the trim's own accelerations: a fixed point
+        f_z = dynamics.wheel_loads(params, vx, ax_c, ay_c)
+        per_slip = tire.force_per_slip(kappa, sigma_y, f_z, road.friction, params.tire)
+        f_t, f_n = per_slip * kappa, -per_slip * sigma_y
+        fx, fy, mz = dynamics.body_forces(
+            params, road, vx, vy, f_z, (f_t, f_n, cos_d, sin_d)
+        )
+        ax_c, ay_c = fx / m, fy / m
+    a_t = ax_c * jnp.cos(beta) + ay_c * jnp.sin(beta)
+    a_n_model = -ax_c * jnp.sin(beta) + ay_c * jnp.cos(beta)
+    lever = params.wheel_x[0]
+
+    t_brake = params.brake_torque
+    if name == "passive":
+        train = params.powertrain
+        g = jnp.asarray(gear, jnp.int32)
+        ratio = pt.pick(train.gearbox.ratios, g) * train.gearbox.final_drive
+        inertia = params.wheel_inertia / pt.pick(train.gearbox.efficiency, g)
+        inertia = inertia + pt.pick(train.gearbox.inertia, g) * ratio * ratio / 4.0
+    else:
+        inertia = params.wheel_inertia
+    # Wheel spin in equilibrium with the torque while the speed changes: the slip is
+    # constant when omega grows as omega a_t / v, which takes the wheel's inertia
+    # plus the lag of the 2 ms linearly implicit spin step (dt R k, k its stiffness).
+    k = per_slip * r_w / jnp.sqrt(v_t * v_t + v_reg2)
+    inertia = inertia + dynamics.DT * r_w * k
+    t_req = r_w * f_t + inertia * omega * a_t / v
+    omega_e = jnp.zeros_like(v)
+    gear_ok = jnp.ones_like(v)
+    lsd = jnp.ones(2, dtype=v.dtype)
+    if name == "active":
+        t_max = pt.motor_torque_limit(omega, params.powertrain)
+        residual = jnp.zeros(4, dtype=v.dtype)
+        margins = jnp.concatenate([(t_max - t_req) / 1e3, (t_req + t_brake) / 1e3])
+    elif name == "fixed_split":
+        t_max = pt.motor_torque_limit(omega, params.powertrain)
+        t_cmd = jnp.where(pedal > 0.0, pedal * t_max, pedal * t_brake)
+        residual = (t_cmd - t_req) / 1e3
+        margins = jnp.concatenate([omega, omega]) / 10.0  # rolling, not locked
+    else:
+        omega_mean = jnp.mean(omega)
+        omega_e = jnp.maximum(omega_mean * ratio, train.engine.omega_idle)
+        t_e = pt.engine_torque(omega_e, jnp.maximum(pedal, 0.0), train.engine)
+        d = t_e * ratio
+        front = pt.central_front_share(
+            (omega[0] + omega[1]) / 2.0,
+            (omega[2] + omega[3]) / 2.0,
+            train.differentials,
+        )
+        axle = jnp.stack([d * front, d * (1.0 - front)])
+        t_cmd = jnp.repeat(axle / 2.0, 2) - jnp.maximum(-pedal, 0.0) * t_brake
+        residual = (t_cmd - t_req) / 1e3
+        limit = pt.lsd_slip_limit(axle, train.differentials)
+        pairs = omega.reshape(2, 2)
+        ratio_lr = jnp.abs(pairs[:, 0] - pairs[:, 1]) / jnp.sum(jnp.abs(pairs), 1)
+        lsd = (limit - ratio_lr) * 10.0
+        margins = jnp.concatenate(
+            [
+                omega / 10.0,
+                (train.engine.omega_limiter - omega_e)[None] / 100.0,
+                jnp.ones(3, dtype=v.dtype),
+            ]
+        )
+        state = pt.GearboxState(
+            gear=g, shift_timer=jnp.zeros_like(v), engine_omega=omega_e
+        )
+        kept = pt.shift(state, omega_mean, train, dynamics.DT).gear == g
+        gear_ok = kept.astype(v.dtype)
+    slip = jnp.sqrt(kappa * kappa + sigma_y * sigma_y)
+    slip_margin = (s_peak - slip) * 10.0
+    return jnp.concatenate(
+        [
+            jnp.stack([a_t, a_n_model - a_n, mz / (m * lever)]),
+            residual,
+            margins,
+            slip_margin,
+            lsd,
+            omega,
+            jnp.stack([omega_e, gear_ok, ax_c, ay_c]),
+            t_req,
+        ]
+    )
+
+
+_IDX_RES = slice(3, 7)
+_IDX_MARG = slice(7, 15)
+_IDX_SLIP = slice(15, 19)
+_IDX_LSD = slice(19, 21)
+_IDX_OMEGA = slice(21, 25)
+_IDX_OMEGA_E, _IDX_GEAR_OK, _IDX_AX, _IDX_AY = 25, 26, 27, 28
+_IDX_TORQUE = slice(29, 33)
+
+
+class _Trim:
+    """Jitted values and Jacobians of the trim quantities for one car kind."""
+
+    def __init__(self, name: str, params=None):
+        self.name = name
+        with jax.enable_x64(True):
+            self.params = _f64(cars.make(name) if params is None else params)
+        self.s_peak = peak_slip(self.params)
+        lock = float(self.params.steer_lock)
+
+        def values_and_jac(x, v, gear):
+            fun = lambda z: _trim_quantities(  # noqa: E731
+                self.params, name, gear, v, self.s_peak, z
+            )
+            return fun(x), jax.jacfwd(fun)(x)
+
+        with jax.enable_x64(True):
+            self._fn = jax.jit(values_and_jac)
+        self.bounds = [
+            (-_BOUND_BETA, _BOUND_BETA),
+            (-lock, lock),
+            *[(-_MAX_KAPPA, _MAX_KAPPA)] * 4,
+            (-1.0, 1.0) if name != "active" else (0.0, 0.0),
+            (0.0, 60.0),
+        ]
+        self._cache = (None, None)
+
+    def evaluate(self, x, v, gear):
+        key = (tuple(np.round(x, 15)), v, gear)
+        if self._cache[0] != key:
+            with jax.enable_x64(True):
+                val, jac = self._fn(
+                    jnp.asarray(x, jnp.float64), jnp.float64(v), jnp.int32(gear)
+                )
+            self._cache = (key, (np.asarray(val), np.asarray(jac)))
+        return self._cache[1]
+
+    def solve(self, v, gear, mode, target, x0):
+        """One trim: ``mode`` "max"/"min" a_t at ``a_n = target``, or "lat" max a_n.
+
+        Returns (x, quantities, feasible).
+        """
+        ev = lambda x: self.evaluate(x, v, gear)  # noqa: E731
+        if mode == "lat":
+
+            def obj(x):
+                val, jac = ev(x)
+                return -x[7] / 10.0, -np.eye(_N_X)[7] / 10.0
+
+        else:
+            sign = 1.0 if mode == "max" else -1.0
+
+            def obj(x):
+                val, jac = ev(x)
+                return -sign * val[0] / 10.0, -sign * jac[0] / 10.0
+
+        eq_rows = [1, 2]
+        if self.name != "active":
+            eq_rows += list(range(3, 7))
+        ineq_rows = list(range(7, 21))
+        if mode == "lat":
+            ineq_rows = [0, *ineq_rows]  # a_t >= 0: held at constant speed
+        shift = np.zeros(len(ineq_rows))
+        if mode == "lat":
+            shift[0] = target  # a_t >= target (0, or the straight-line limit)
+        cons = [
+            {
+                "type": "eq",
+                "fun": lambda x: ev(x)[0][eq_rows],
+                "jac": lambda x: ev(x)[1][eq_rows],
+            },
+            {
+                "type": "ineq",
+                "fun": lambda x: ev(x)[0][ineq_rows] - shift,
+                "jac": lambda x: ev(x)[1][ineq_rows],
+            },
+        ]
+        bounds = list(self.bounds)
+        if mode != "lat":
+            bounds[7] = (target, target)
+        x0 = np.clip(
+            np.asarray(x0, float), [b[0] for b in bounds], [b[1] for b in bounds]
+        )
+        res = minimize(
+            obj,
+            x0,
+            jac=True,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=cons,
+            options={"maxiter": 200, "ftol": 1e-12},
+        )
+        x = res.x
+        val, _ = ev(x)
+        viol = max(
+            np.max(np.abs(val[eq_rows])), -min(np.min(val[ineq_rows] - shift), 0.0)
+        )
+        feasible = bool(viol < 2e-3) and val[_IDX_GEAR_OK] > 0.5
+        return x, val, feasible
+
+    def start(self, v, a_n, mode, scale=1.0):
+        """A fresh start: kinematic steering, slips and pedal of the right sign."""
+        wheelbase = float(self.params.wheel_x[0] - self.params.wheel_x[2])
+        delta = wheelbase * a_n / max(v, 1.0) ** 2
+        k = {"max": 0.08, "min": -0.08, "lat": 0.01}[mode] * scale
+        p = {"max": 0.8, "min": -0.3, "lat": 0.1}[mode] if self.name != "active" else 0
+        beta = -0.02 * scale
+        return np.array([beta, np.clip(delta, -0.3, 0.3), k, k, k, k, p, a_n])
+
+
+def _gears(trim: _Trim, v: float) -> list[int]:
+    """Passive car: gears worth trying at speed v (engine below the limiter)."""
+    if trim.name != "passive":
+        return [0]
+    train = trim.params.powertrain
+    g = np.asarray(train.gearbox.ratios * train.gearbox.final_drive)
+    omega = v / float(np.mean(trim.params.wheel_radius))
+    ok = [i for i in range(len(g)) if omega * g[i] < float(train.engine.omega_limiter)]
+    return ok or [len(g) - 1]
+
+
+def _best(trim, v, mode, target, starts):
+    best = None
+    for gear in _gears(trim, v):
+        for x0 in starts:
+            x, val, ok = trim.solve(v, gear, mode, target, x0)
+            if not ok:
+                continue
+            score = {"lat": x[7], "max": val[0], "min": -val[0]}[mode]
+            if best is None or score > best[0] + 1e-9:
+                best = (score, x, val, gear)
+    return best
+
+
+@dataclass(frozen=True)
+class TrimPoint:
+    """One trimmed quasi-steady state (for simulation and checks)."""
+
+    car: str
+    v: float  # [m/s]
+    a_t: float  # [m/s^2] along the path
+    a_n: float  # [m/s^2] across it (left positive)
+    x: np.ndarray  # beta, delta, kappa (4), pedal, a_n
+    gear: int  # passive car's gear index (0 = first); 0 otherwise
+    omega: np.ndarray  # [rad/s] wheel spins (4,)
+    omega_e: float  # [rad/s] engine speed (passive)
+    ax_car: float  # [m/s^2] car-frame accelerations (drive the loads)
+    ay_car: float
+    torque: np.ndarray  # [N m] net torque on each wheel (drive - brake), (4,)
+
+
+def _point(name, v, best) -> TrimPoint:
+    _, x, val, gear = best
+    return TrimPoint(
+        car=name,
+        v=v,
+        a_t=float(val[0]),
+        a_n=float(x[7]),
+        x=np.array(x),
+        gear=gear,
+        omega=np.array(val[_IDX_OMEGA]),
+        omega_e=float(val[_IDX_OMEGA_E]),
+        ax_car=float(val[_IDX_AX]),
+        ay_car=float(val[_IDX_AY]),
+        torque=np.array(val[_IDX_TORQUE]),
+    )
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """A car's g-g-v envelope on a grid (a_y >= 0; symmetric in a_y)."""
+
+    car: str
+    v: np.ndarray  # [nv] m/s (the first, 1 m/s, stands for standstill)
+    fraction: np.ndarray  # [nf] a_y / a_y,max(v) of the grid's columns
+    a_y_max: np.ndarray  # [nv] steady-cornering lateral limit (a_x_max 0 there)
+    a_y: np.ndarray  # [nv, nf] fraction * a_y_max
+    a_x_max: np.ndarray  # [nv, nf] largest driving acceleration
+    a_x_min: np.ndarray  # [nv, nf] largest braking (most negative) acceleration
+
+    def lateral_limit(self, v):
+        """a_y,max at speed(s) v (linear in v; constant below the first grid speed)."""
+        return np.interp(v, self.v, self.a_y_max)
+
+    def _lookup(self, table, v, a_y):
+        v = np.clip(np.asarray(v, float), self.v[0], self.v[-1])
+        f = np.clip(np.abs(a_y) / self.lateral_limit(v), 0.0, 1.0)
+        i = np.clip(np.searchsorted(self.v, v, side="right") - 1, 0, len(self.v) - 2)
+        w = (v - self.v[i]) / (self.v[i + 1] - self.v[i])
+        lo = np.array(
+            [
+                np.interp(fi, self.fraction, table[k])
+                for fi, k in zip(np.atleast_1d(f), np.atleast_1d(i), strict=True)
+            ]
+        )
+        hi = np.array(
+            [
+                np.interp(fi, self.fraction, table[k + 1])
+                for fi, k in zip(np.atleast_1d(f), np.atleast_1d(i), strict=True)
+            ]
+        )
+        out = (1.0 - np.atleast_1d(w)) * lo + np.atleast_1d(w) * hi
+        return out.reshape(np.shape(v)) if np.ndim(v) else float(out[0])
+
+    def drive_limit(self, v, a_y):
+        """Largest a_x at (v, a_y), bilinear in (v, a_y / a_y,max(v))."""
+        return self._lookup(self.a_x_max, v, a_y)
+
+    def brake_limit(self, v, a_y):
+        """Most negative a_x at (v, a_y)."""
+        return self._lookup(self.a_x_min, v, a_y)
+
+    def arrays(self):
+        """(v, a_y, a_x_max, a_x_min)."""
+        return self.v, self.a_y, self.a_x_max, self.a_x_min
+
+
+def compute_envelope(
+    name: str,
+    speeds=SPEEDS,
+    n_lateral: int = N_LATERAL,
+    params=None,
+    keep_points: bool = False,
+):
+    """Trim the car ``name`` on a (speed, lateral fraction) grid.
+
+    Returns:
+      The :class:`Envelope` (and the list of :class:`TrimPoint` if ``keep_points``).
+    """
+    trim = _trim_for(name, params)
+    u = np.linspace(0.0, 1.0, n_lateral)
+    fraction = 1.0 - (1.0 - u) ** 2  # denser towards the lateral limit
+    speeds = np.asarray(speeds, float)
+    nv, nf = len(speeds), len(fraction)
+    a_y_max = np.zeros(nv)
+    a_x = {"max": np.zeros((nv, nf)), "min": np.zeros((nv, nf))}
+    points = []
+    for i, v in enumerate(speeds):
+        straight = _best(
+            trim, v, "max", 0.0, [trim.start(v, 0.0, "max", s) for s in (1.0, 0.4, 0.1)]
+        )
+        if straight is None:
+            raise RuntimeError(f"{name}: no straight-line trim at {v} m/s")
+        floor = min(0.0, straight[2][0])  # above the top speed: its straight a_x
+        guess = 9.81 * 1.5
+        guesses = [
+            guess,
+            0.5 * guess,
+            min(guess, 0.2 * v * v),
+            min(guess, 0.05 * v * v),
+        ]
+        lat = _best(trim, v, "lat", floor, [trim.start(v, g, "lat") for g in guesses])
+        if lat is None:
+            raise RuntimeError(f"{name}: no lateral trim at {v} m/s")
+        a_y_max[i] = lat[1][7]
+        points.append(_point(name, v, lat))
+        for mode in ("max", "min"):
+            prev = None
+            for j in range(nf - 1, -1, -1) if mode == "max" else range(nf):
+                a_n = fraction[j] * a_y_max[i]
+                starts = [
+                    trim.start(v, a_n, mode),
+                    trim.start(v, a_n, mode, 0.4),
+                    lat[1].copy(),
+                ]
+                starts[2][7] = a_n
+                if prev is not None:
+                    p = prev.copy()
+                    p[7] = a_n
+                    starts.insert(0, p)
+                best = _best(trim, v, mode, a_n, starts)
+                if best is None:
+                    if j == nf - 1:
+                        best = lat  # the lateral limit itself
+                    else:
+                        raise RuntimeError(f"{name}: no {mode} trim at {v}, {a_n}")
+                prev = best[1]
+                a_x[mode][i, j] = best[2][0]
+                points.append(_point(name, v, best))
+    env = Envelope(
+        car=name,
+        v=speeds,
+        fraction=fraction,
+        a_y_max=a_y_max,
+        a_y=fraction[None, :] * a_y_max[:, None],
+        a_x_max=a_x["max"],
+        a_x_min=a_x["min"],
+    )
+    return (env, points) if keep_points else env
+
+
+_TRIMS: dict[str, _Trim] = {}
+
+
+def _trim_for(name: str, params=None) -> _Trim:
+    if params is not None:
+        return _Trim(name, params)
+    if name not in _TRIMS:
+        _TRIMS[name] = _Trim(name)
+    return _TRIMS[name]
+
+
+def top_speed(name: str, params=None, lo: float = 60.0, hi: float = 95.0) -> float:
+    """[m/s] where the trimmed straight-line driving limit is 0 (drive = drag)."""
+    trim = _trim_for(name, params)
+
+    def drive(v):
+        b = _best(
+            trim,
+            v,
+            "max",
+            0.0,
+            [trim.start(v, 0.0, "max", 0.1), trim.start(v, 0.0, "max", 0.4)],
+        )
+        return -1.0 if b is None else b[2][0]
+
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if drive(mid) > 0.0 else (lo, mid)
+        if hi - lo < 0.01:
+            break
+    return 0.5 * (lo + hi)
+
+
+def params_key(name: str, params=None, **grid) -> str:
+    """Hash of the car's parameters, the grid and :data:`ENVELOPE_VERSION`."""
+    params = cars.make(name) if params is None else params
+    h = hashlib.sha256(f"{name}|{ENVELOPE_VERSION}|{sorted(grid.items())}".encode())
+    for leaf in jax.tree_util.tree_leaves(params):
+        a = np.asarray(leaf)
+        h.update(str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()[:16]
+
+
+_MEMORY: dict[str, Envelope] = {}
+
+
+def cache_dir() -> pathlib.Path:
+    """``$A4WD_CACHE`` or ``~/.cache/a4wd_jax``."""
+    return pathlib.Path(
+        os.environ.get("A4WD_CACHE", pathlib.Path.home() / ".cache" / "a4wd_jax")
+    )
+
+
+def envelope(
+    name: str,
+    speeds=SPEEDS,
+    n_lateral: int = N_LATERAL,
+    params=None,
+    disk: bool = True,
+) -> Envelope:
+    """The car's envelope, cached in memory and on disk by its parameters' hash.
+
+    The key covers every parameter leaf, the grid and :data:`ENVELOPE_VERSION`, so a
+    changed car or grid recomputes instead of reading a stale file.
+    """
+    key = params_key(name, params, speeds=tuple(speeds), n_lateral=n_lateral)
+    if key in _MEMORY:
+        return _MEMORY[key]
+    path = cache_dir() / f"envelope-{name}-{key}.npz"
+    if disk and path.exists():
+        d = np.load(path)
+        env = Envelope(car=name, **{k: d[k] for k in d.files})
+    else:
+        env = compute_envelope(name, speeds, n_lateral, params)
+        if disk:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(
+                tmp,
+                v=env.v,
+                fraction=env.fraction,
+                a_y_max=env.a_y_max,
+                a_y=env.a_y,
+                a_x_max=env.a_x_max,
+                a_x_min=env.a_x_min,
+            )
+            os.replace(tmp, path)
+    _MEMORY[key] = env
+    return env
+
+
+# -- holding a trimmed point in simulation ------------------------------------------
+
+
+def hold(point: TrimPoint, params=None, duration: float = 0.1):
+    """Run :func:`dynamics.step` from the trimmed state with its controls held.
+
+    Returns:
+      (a_t, a_n) [m/s^2] per step, along and across the velocity (float64).
+    """
+    name = point.car
+    with jax.enable_x64(True):
+        p = _f64(cars.make(name) if params is None else params)
+        beta, delta, pedal = point.x[0], point.x[1], point.x[6]
+        v = point.v
+        if name == "passive":
+            drive = pt.GearboxState(
+                gear=jnp.int32(point.gear),
+                shift_timer=jnp.float64(0.0),
+                engine_omega=jnp.float64(point.omega_e),
+            )
+        else:
+            drive = pt.MotorState()
+        f64 = jnp.float64
+        state = dynamics.VehicleState(
+            x=f64(0.0),
+            y=f64(0.0),
+            yaw=f64(0.0),
+            vx=f64(v * np.cos(beta)),
+            vy=f64(v * np.sin(beta)),
+            yaw_rate=f64(point.a_n / v),
+            wheel_omega=jnp.asarray(point.omega, f64),
+            steer=f64(delta),
+            ax=f64(point.ax_car),
+            ay=f64(point.ay_car),
+            powertrain=drive,
+        )
+        steer = delta / float(p.steer_lock)
+        if name == "active":
+            omega = jnp.asarray(point.omega)
+            t_req = point.torque
+            t_max = np.asarray(pt.motor_torque_limit(omega, p.powertrain))
+            act = np.where(
+                t_req >= 0, t_req / t_max, t_req / np.asarray(p.brake_torque)
+            )
+            controls = jnp.asarray([steer, *act], f64)
+        elif name == "fixed_split":
+            controls = jnp.asarray([steer, pedal, pedal, pedal, pedal], f64)
+        else:
+            controls = jnp.asarray([steer, pedal], f64)
+        n = int(round(duration / dynamics.DT))
+        _, info = jax.jit(dynamics.rollout)(p, state, jnp.tile(controls, (n, 1)))
+        ax, ay = np.asarray(info["ax"]), np.asarray(info["ay"])
+        b = np.arctan2(np.asarray(info["vy"]), np.asarray(info["vx"]))
+    return ax * np.cos(b) + ay * np.sin(b), -ax * np.sin(b) + ay * np.cos(b)
+
+
+# -- the quasi-steady-state lap -----------------------------------------------------
+
+
+def lateral_speed_limit(env: Envelope, curvature) -> np.ndarray:
+    """[m/s] the largest v with v^2 |kappa| <= a_y,max(v) (the grid's top if none)."""
+    v = np.linspace(env.v[0], env.v[-1], 20001)
+    h = env.lateral_limit(v) / (v * v)  # decreasing in v
+    k = np.abs(np.asarray(curvature, float))
+    return np.where(k <= h[-1], v[-1], np.interp(k, h[::-1], v[::-1]))
+
+
+def qss_profile(
+    env: Envelope, s, curvature, v_start: float | None = 0.0, v_end: float | None = None
+) -> dict:
+    """The forward-backward QSS speed profile on a path.
+
+    Args:
+      env: the car's envelope.
+      s: [N] m, increasing distances along the path; curvature: [N] 1/m there.
+      v_start: [m/s] speed at s[0] (0: the standing start); None: a flying
+        (periodic) lap, where s[-1] + (s[1] - s[0]) wraps to s[0].
+      v_end: [m/s] an upper bound on the speed at s[-1] (None: free).
+
+    Returns:
+      dict of arrays over the N points: ``s, v, a_x, a_y, t`` (time since s[0]) and
+      ``lap_time`` (float: to s[-1]; periodic: one full lap).
+    """
+    s = np.asarray(s, float)
+    k = np.asarray(curvature, float)
+    n = len(s)
+    periodic = v_start is None
+    if periodic:
+        ds0 = s[1] - s[0]
+        length = s[-1] - s[0] + ds0
+        s_run = np.concatenate([s - length, s, s + length])
+        k_run = np.tile(k, 3)
+    else:
+        s_run, k_run = s, k
+    v_lat = lateral_speed_limit(env, k_run)
+    v = v_lat.copy()
+    ds = np.diff(s_run)
+
+    def step(v0, kap, d, limit):
+        # Heun's step in v^2 over d, the limit evaluated at the a_y of each speed.
+        a0 = limit(v0, v0 * v0 * kap)
+        v1 = np.sqrt(max(v0 * v0 + 2.0 * a0 * d, 0.0))
+        a1 = limit(v1, v1 * v1 * kap)
+        return np.sqrt(max(v0 * v0 + (a0 + a1) * d, 0.0))
+
+    if not periodic:
+        v[0] = min(v[0], v_start)
+    else:
+        v[0] = min(v[0], v_lat.min())
+    for i in range(len(v) - 1):
+        nxt = step(v[i], k_run[i], ds[i], env.drive_limit)
+        v[i + 1] = min(v[i + 1], nxt)
+    if v_end is not None:
+        v[-1] = min(v[-1], v_end)
+
+    for i in range(len(v) - 1, 0, -1):
+        prev = step(v[i], k_run[i], ds[i - 1], lambda vb, ay: -env.brake_limit(vb, ay))
+        v[i - 1] = min(v[i - 1], prev)
+    if periodic:
+        v = v[n : 2 * n]
+        s_out, k_out = s, k
+        v_next = np.append(v[1:], v[0])
+        ds_all = np.append(np.diff(s), ds0)
+    else:
+        s_out, k_out = s, k
+        v_next = v[1:]
+        ds_all = np.diff(s)
+    v_here = v if periodic else v[:-1]
+    dt = 2.0 * ds_all / np.maximum(v_here + v_next, 1e-9)
+    a_x = (v_next**2 - v_here**2) / (2.0 * ds_all)
+    t = np.concatenate([[0.0], np.cumsum(dt)])
+    lap_time = float(t[-1])
+    if periodic:
+        t = t[:-1]
+    else:
+        a_x = np.append(a_x, a_x[-1])
+    return {
+        "s": s_out,
+        "v": v,
+        "a_x": a_x,
+        "a_y": v * v * k_out,
+        "t": t,
+        "lap_time": lap_time,
+    }
+
+
+def qss_lap(name: str, line=None, spacing: float = 1.0, env: Envelope | None = None):
+    """QSS standing-start and flying laps of car ``name`` on brondehach's race line.
+
+    Returns:
+      dict: ``standing`` (profile over ``line.lap_distance()`` from 0 m/s),
+      ``flying`` (periodic profile over the whole line), each a :func:`qss_profile`
+      dict.
+    """
+    from a4wd_jax import raceline, track
+
+    if line is None:
+        line = raceline.min_curvature(track.load("brondehach"))
+    env = envelope(name) if env is None else env
+    r = line.resample(spacing)
+    s, kappa = np.asarray(r["s"]), np.asarray(r["curvature"])
+    lap = line.lap_distance()
+    inside = s <= lap
+    s_std = np.append(s[inside], lap)
+    k_std = np.append(kappa[inside], np.interp(lap, s, kappa))
+    return {
+        "standing": qss_profile(env, s_std, k_std, v_start=0.0),
+        "flying": qss_profile(env, s, kappa, v_start=None),
+    }

@@ -1,0 +1,120 @@
+"""g-g-v envelopes trimmed from the cars' own models and the QSS lap (issue 12)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from a4wd_jax import cars, dynamics, references
+
+G = 9.80665
+
+
+@pytest.fixture(scope="module")
+def active():
+    return references.compute_envelope(
+        "active", speeds=[10.0, 30.0, 60.0], n_lateral=3, keep_points=True
+    )
+
+
+@pytest.fixture(scope="module")
+def passive():
+    return references.compute_envelope(
+        "passive", speeds=[10.0, 30.0], n_lateral=3, keep_points=True
+    )
+
+
+def _hold_error(point):
+    a_t, a_n = references.hold(point, duration=0.05)
+    err = np.hypot(a_t.mean() - point.a_t, a_n.mean() - point.a_n)
+    return err / max(np.hypot(point.a_t, point.a_n), 1.0)
+
+
+def test_trimmed_points_hold_in_simulation(active, passive):
+    """Each trimmed state, stepped with its controls for 0.05 s, keeps (a_t, a_n)."""
+    points = active[1][::3] + passive[1][::3]
+    errors = [_hold_error(p) for p in points]
+    worst = int(np.argmax(errors))
+    print(f"{len(points)} points, worst {errors[worst]:.4f} at {points[worst]}")
+    assert max(errors) < 0.02
+
+
+def test_lateral_limit_agrees_with_ramp_steer(active, passive):
+    """About 2.1 g at 30 m/s (ramp steer 20.8, axle limit 21.4 m/s^2, test_dynamics)."""
+    for env in (active[0], passive[0]):
+        a_y = env.lateral_limit(30.0)
+        print(env.car, a_y)
+        assert 20.0 < a_y < 22.0
+        # a_x_max is 0 at the steady lateral limit; braking is harder than driving
+        i = int(np.argmin(np.abs(env.v - 30.0)))
+        assert abs(env.a_x_max[i, -1]) < 0.05
+        assert np.all(env.a_x_min[i] < env.a_x_max[i] + 1e-9)
+
+
+@pytest.mark.parametrize("name, km_h", [("active", 307.8), ("passive", 302.3)])
+def test_top_speed_where_drive_equals_drag(name, km_h):
+    """Top speeds of tests/test_dynamics.py's launches (307.8 / 302.3 km/h)."""
+    v = references.top_speed(name, lo=80.0, hi=88.0)
+    print(name, v * 3.6)
+    assert abs(v * 3.6 - km_h) / km_h < 0.01
+
+
+def test_qss_on_a_circle_is_the_analytic_lap(active):
+    env = active[0]
+    R = 60.0
+    # the fixed point v^2 / R = a_y,max(v), by bisection
+    lo, hi = 1.0, 60.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid * mid / R < env.lateral_limit(mid) else (lo, mid)
+    v = 0.5 * (lo + hi)
+    s = np.arange(0.0, 2 * np.pi * R, 1.0)
+    lap = references.qss_profile(env, s, np.full_like(s, 1.0 / R), v_start=None)
+    assert np.allclose(lap["v"], v, rtol=1e-3)
+    assert lap["lap_time"] == pytest.approx(2 * np.pi * R / v, rel=2e-3)
+
+
+def _traction_control_run(v0, v1):
+    """Active car, full throttle with the slip held near the tyre's peak."""
+    params = cars.make("active")
+    s_peak = references.peak_slip(params)
+    n = 2000
+
+    def body(state, _):
+        omega_r = state.wheel_omega * params.wheel_radius
+        kappa = (omega_r - state.vx) / jnp.sqrt(state.vx**2 + params.slip_speed**2)
+        torque = jnp.clip(1.0 - 40.0 * (kappa - 0.9 * s_peak), 0.0, 1.0)
+        state, info = dynamics.step(
+            params, state, jnp.concatenate([jnp.zeros(1), torque])
+        )
+        return state, info["vx"]
+
+    state = dynamics.init_state(params, speed=v0)
+    _, vx = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(state)
+    vx = np.asarray(vx)
+    return float(np.interp(v1, vx, np.arange(1, n + 1) * dynamics.DT))
+
+
+def test_qss_straight_acceleration_matches_simulation(active):
+    env = references.compute_envelope(
+        "active", speeds=[10.0, 15.0, 20.0, 25.0, 30.0], n_lateral=2
+    )
+    s = np.arange(0.0, 400.0, 0.5)
+    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=10.0)
+    i = int(np.argmax(lap["v"] >= 28.0))  # the profile stops at the grid's top
+    t_qss = float(np.interp(28.0, lap["v"][i - 1 : i + 1], lap["t"][i - 1 : i + 1]))
+    t_sim = _traction_control_run(10.0, 28.0)
+    print(f"10 -> 28 m/s: QSS {t_qss:.3f} s, simulated {t_sim:.3f} s")
+    assert t_qss == pytest.approx(t_sim, rel=0.03)
+
+
+def test_standing_start_and_cache_key(tmp_path, monkeypatch, active):
+    env = active[0]
+    s = np.arange(0.0, 500.0, 1.0)
+    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=0.0)
+    assert lap["v"][0] == 0.0 and np.all(np.diff(lap["v"]) >= -1e-9)
+    assert np.isfinite(lap["lap_time"])
+    k1 = references.params_key("active")
+    changed = cars.make("active").replace(mass=jnp.float32(1200.0))
+    assert references.params_key("active", changed) != k1
+    assert references.params_key("active", speeds=(1.0,)) != k1
