@@ -1,10 +1,9 @@
 """Worst error in ulp of the tyre's float32 atan, sin and cos (a4wd_jax.tire).
 
 Every float32 from 2^-8 up to 5 pi / 4 (sin, cos) or 2^25 (atan; above, atan rounds
-to pi / 2), every 101st below 2^-8 down to 1e-30, both signs, against float64
-numpy rounded error-free (the error is measured against the float64 value, in units
-of the float32 ulp there). Run: ``python experiments/fastmath_ulp.py`` (a few
-minutes on 2 cores).
+to pi / 2), every 101st below 2^-8 down to 1e-30, both signs; the error is measured
+against numpy's float64 value, in units of the float32 ulp there. Run:
+``python experiments/fastmath_ulp.py`` (a few minutes on 2 cores).
 """
 
 from __future__ import annotations
