@@ -59,11 +59,16 @@ from scipy.optimize import minimize
 from a4wd_jax import cars, dynamics, tire
 from a4wd_jax import powertrain as pt
 
-ENVELOPE_VERSION = 1  # bump when the trim problem changes: part of the cache key
+ENVELOPE_VERSION = 4  # bump when the trim problem changes: part of the cache key
 SPEEDS = tuple(float(v) for v in [1.0, *range(5, 90, 5)])  # [m/s] 1 stands for 0
 N_LATERAL = 8  # lateral-acceleration fractions per speed (full grid)
 _BOUND_BETA = 0.35  # [rad] body-slip search range
 _MAX_KAPPA = 0.6
+# Largest constraint violation of an accepted trim, in the scaled residuals: m/s^2,
+# kN m of wheel torque, 0.1 of slip.
+TOLERANCE = 1e-5
+# Scales of the unknowns (beta, delta, four slips, pedal, a_n) for the solver.
+_X_SCALE = np.array([0.1, 0.1, 0.02, 0.02, 0.02, 0.02, 1.0, 10.0, 1.0, 1.0])
 
 
 def _f64(tree):
@@ -83,8 +88,9 @@ def peak_slip(params: dynamics.VehicleParams) -> float:
 
 
 # -- the trim residuals ------------------------------------------------------------
-# x = (beta, delta, kappa_FL, kappa_FR, kappa_RL, kappa_RR, pedal, a_n)
-_N_X = 8
+# x = (beta, delta, kappa_FL, kappa_FR, kappa_RL, kappa_RR, pedal, a_n,
+#      LSD torque transfer front, rear [kN m] (passive; 0 otherwise))
+_N_X = 10
 
 
 def _trim_quantities(params, name, gear, v, s_peak, x):
@@ -135,6 +141,8 @@ def _trim_quantities(params, name, gear, v, s_peak, x):
     omega_e = jnp.zeros_like(v)
     gear_ok = jnp.ones_like(v)
     lsd = jnp.ones(2, dtype=v.dtype)
+    lsd_sign = jnp.zeros(2, dtype=v.dtype)
+    lsd_comp = jnp.zeros(2, dtype=v.dtype)
     if name == "active":
         t_max = pt.motor_torque_limit(omega, params.powertrain)
         residual = jnp.zeros(4, dtype=v.dtype)
@@ -155,12 +163,28 @@ def _trim_quantities(params, name, gear, v, s_peak, x):
             train.differentials,
         )
         axle = jnp.stack([d * front, d * (1.0 - front)])
+        transfer = 1e3 * x[8:10]  # left minus right wheel torque of each axle
         t_cmd = jnp.repeat(axle / 2.0, 2) - jnp.maximum(-pedal, 0.0) * t_brake
+        # The pull moves the two wheels' speeds by equal and opposite amounts each
+        # step: as torques, in proportion to each wheel's effective inertia.
+        w = inertia.reshape(2, 2) / jnp.sum(inertia.reshape(2, 2), 1, keepdims=True)
+        t_cmd = t_cmd + jnp.stack(
+            [
+                transfer[0] * w[0, 0],
+                -transfer[0] * w[0, 1],
+                transfer[1] * w[1, 0],
+                -transfer[1] * w[1, 1],
+            ]
+        )
         residual = (t_cmd - t_req) / 1e3
         limit = pt.lsd_slip_limit(axle, train.differentials)
         pairs = omega.reshape(2, 2)
         ratio_lr = jnp.abs(pairs[:, 0] - pairs[:, 1]) / jnp.sum(jnp.abs(pairs), 1)
         lsd = (limit - ratio_lr) * 10.0
+        # the limited-slip pull passes torque to the slower wheel, only at the limit
+        faster_left = (pairs[:, 0] - pairs[:, 1]) / jnp.sum(jnp.abs(pairs), 1)
+        lsd_sign = -x[8:10] * faster_left * 10.0
+        lsd_comp = x[8:10] * lsd
         margins = jnp.concatenate(
             [
                 omega / 10.0,
@@ -185,6 +209,8 @@ def _trim_quantities(params, name, gear, v, s_peak, x):
             omega,
             jnp.stack([omega_e, gear_ok, ax_c, ay_c]),
             t_req,
+            lsd_sign,
+            lsd_comp,
         ]
     )
 
@@ -196,6 +222,8 @@ _IDX_LSD = slice(19, 21)
 _IDX_OMEGA = slice(21, 25)
 _IDX_OMEGA_E, _IDX_GEAR_OK, _IDX_AX, _IDX_AY = 25, 26, 27, 28
 _IDX_TORQUE = slice(29, 33)
+_ROWS_LSD_SIGN = [33, 34]  # inequalities
+_ROWS_LSD_COMP = [35, 36]  # equalities (complementarity)
 
 
 class _Trim:
@@ -222,6 +250,7 @@ class _Trim:
             *[(-_MAX_KAPPA, _MAX_KAPPA)] * 4,
             (-1.0, 1.0) if name != "active" else (0.0, 0.0),
             (0.0, 60.0),
+            *[(-3.0, 3.0) if name == "passive" else (0.0, 0.0)] * 2,
         ]
         self._cache = (None, None)
 
@@ -235,29 +264,43 @@ class _Trim:
             self._cache = (key, (np.asarray(val), np.asarray(jac)))
         return self._cache[1]
 
-    def solve(self, v, gear, mode, target, x0):
+    def solve(self, v, gear, mode, target, x0, lsd_mode=(False, False)):
         """One trim: ``mode`` "max"/"min" a_t at ``a_n = target``, or "lat" max a_n.
 
         Returns (x, quantities, feasible).
         """
-        ev = lambda x: self.evaluate(x, v, gear)  # noqa: E731
+        sc = _X_SCALE  # SLSQP works on x / sc: every unknown of order 1
+
+        def ev(y):
+            val, jac = self.evaluate(y * sc, v, gear)
+            return val, jac * sc[None, :]
+
         if mode == "lat":
 
-            def obj(x):
-                val, jac = ev(x)
-                return -x[7] / 10.0, -np.eye(_N_X)[7] / 10.0
+            def obj(y):
+                return -y[7] * sc[7] / 10.0, -np.eye(_N_X)[7] * sc[7] / 10.0
 
         else:
             sign = 1.0 if mode == "max" else -1.0
 
-            def obj(x):
-                val, jac = ev(x)
+            def obj(y):
+                val, jac = ev(y)
                 return -sign * val[0] / 10.0, -sign * jac[0] / 10.0
 
         eq_rows = [1, 2]
         if self.name != "active":
             eq_rows += list(range(3, 7))
-        ineq_rows = list(range(7, 21))
+        ineq_rows = list(range(7, 19))
+        bounds = list(self.bounds)
+        for j, locked in enumerate(lsd_mode):
+            # open: equal torques, speed ratio within the limit; locked: at the
+            # limit, passing torque to the slower wheel
+            if locked:
+                eq_rows.append(19 + j)
+                ineq_rows.append(_ROWS_LSD_SIGN[j])
+            else:
+                ineq_rows.append(19 + j)
+                bounds[8 + j] = (0.0, 0.0)
         if mode == "lat":
             ineq_rows = [0, *ineq_rows]  # a_t >= 0: held at constant speed
         shift = np.zeros(len(ineq_rows))
@@ -266,36 +309,40 @@ class _Trim:
         cons = [
             {
                 "type": "eq",
-                "fun": lambda x: ev(x)[0][eq_rows],
-                "jac": lambda x: ev(x)[1][eq_rows],
+                "fun": lambda y: ev(y)[0][eq_rows],
+                "jac": lambda y: ev(y)[1][eq_rows],
             },
             {
                 "type": "ineq",
-                "fun": lambda x: ev(x)[0][ineq_rows] - shift,
-                "jac": lambda x: ev(x)[1][ineq_rows],
+                "fun": lambda y: ev(y)[0][ineq_rows] - shift,
+                "jac": lambda y: ev(y)[1][ineq_rows],
             },
         ]
-        bounds = list(self.bounds)
         if mode != "lat":
             bounds[7] = (target, target)
-        x0 = np.clip(
-            np.asarray(x0, float), [b[0] for b in bounds], [b[1] for b in bounds]
-        )
-        res = minimize(
-            obj,
-            x0,
-            jac=True,
-            method="SLSQP",
-            bounds=bounds,
-            constraints=cons,
-            options={"maxiter": 200, "ftol": 1e-12},
-        )
-        x = res.x
-        val, _ = ev(x)
-        viol = max(
-            np.max(np.abs(val[eq_rows])), -min(np.min(val[ineq_rows] - shift), 0.0)
-        )
-        feasible = bool(viol < 2e-3) and val[_IDX_GEAR_OK] > 0.5
+        lo = np.array([b[0] for b in bounds]) / sc
+        hi = np.array([b[1] for b in bounds]) / sc
+        y0 = np.clip(np.asarray(x0, float) / sc, lo, hi)
+        for _ in range(3):  # SLSQP restarted from its own answer until it is tight
+            res = minimize(
+                obj,
+                y0,
+                jac=True,
+                method="SLSQP",
+                bounds=list(zip(lo, hi, strict=True)),
+                constraints=cons,
+                options={"maxiter": 100, "ftol": 1e-12},
+            )
+            val, _ = ev(res.x)
+            viol = max(
+                np.max(np.abs(val[eq_rows])),
+                -min(np.min(val[ineq_rows] - shift), 0.0),
+            )
+            if viol < TOLERANCE or viol > 1e-2:  # done, or not worth polishing
+                break
+            y0 = res.x
+        x = res.x * sc
+        feasible = bool(viol < TOLERANCE) and val[_IDX_GEAR_OK] > 0.5
         return x, val, feasible
 
     def start(self, v, a_n, mode, scale=1.0):
@@ -305,25 +352,53 @@ class _Trim:
         k = {"max": 0.08, "min": -0.08, "lat": 0.01}[mode] * scale
         p = {"max": 0.8, "min": -0.3, "lat": 0.1}[mode] if self.name != "active" else 0
         beta = -0.02 * scale
-        return np.array([beta, np.clip(delta, -0.3, 0.3), k, k, k, k, p, a_n])
+        return np.array([beta, np.clip(delta, -0.3, 0.3), k, k, k, k, p, a_n, 0, 0])
 
 
 def _gears(trim: _Trim, v: float) -> list[int]:
-    """Passive car: gears worth trying at speed v (engine below the limiter)."""
+    """Passive car: the gears the automatic gearbox holds near speed v.
+
+    A gear is tried when :func:`a4wd_jax.powertrain.shift` keeps it at a mean wheel
+    speed within -3 .. +15 % of ``v / R`` (the wheel slips); the trim checks it again
+    at its own wheel speeds.
+    """
     if trim.name != "passive":
         return [0]
     train = trim.params.powertrain
-    g = np.asarray(train.gearbox.ratios * train.gearbox.final_drive)
+    n = int(train.gearbox.ratios.shape[0])
     omega = v / float(np.mean(trim.params.wheel_radius))
-    ok = [i for i in range(len(g)) if omega * g[i] < float(train.engine.omega_limiter)]
-    return ok or [len(g) - 1]
+    kept = set()
+    with jax.enable_x64(True):
+        for g in range(n):
+            state = pt.GearboxState(
+                gear=jnp.int32(g),
+                shift_timer=jnp.float64(0.0),
+                engine_omega=jnp.float64(0.0),
+            )
+            for f in (0.97, 1.0, 1.05, 1.15):
+                new = pt.shift(state, jnp.float64(omega * f), train, dynamics.DT)
+                ratio = float(train.gearbox.ratios[g] * train.gearbox.final_drive)
+                below = omega * f * ratio < float(train.engine.omega_limiter)
+                if int(new.gear) == g and below:
+                    kept.add(g)
+    return sorted(kept) or list(range(n))
+
+
+# Passive car: the limited-slip differentials open, or locked at their speed-ratio
+# limit (tried below this speed, where a corner's wheel-speed difference reaches it).
+_LSD_MODES = ((False, False), (True, True), (False, True), (True, False))
+_LSD_LOCK_SPEED = 35.0
 
 
 def _best(trim, v, mode, target, starts):
     best = None
-    for gear in _gears(trim, v):
+    modes = _LSD_MODES[:1]
+    if trim.name == "passive" and v <= _LSD_LOCK_SPEED and (mode == "lat" or target):
+        modes = _LSD_MODES
+    combos = [(g, m) for g in _gears(trim, v) for m in modes]
+    for gear, lsd_mode in combos:
         for x0 in starts:
-            x, val, ok = trim.solve(v, gear, mode, target, x0)
+            x, val, ok = trim.solve(v, gear, mode, target, x0, lsd_mode)
             if not ok:
                 continue
             score = {"lat": x[7], "max": val[0], "min": -val[0]}[mode]
@@ -470,13 +545,22 @@ def compute_envelope(
                     starts.insert(0, p)
                 best = _best(trim, v, mode, a_n, starts)
                 if best is None:
+                    extra = [trim.start(v, a_n, mode, c) for c in (0.1, 2.0)]
+                    best = _best(trim, v, mode, a_n, extra)
+                if best is None:
                     if j == nf - 1:
                         best = lat  # the lateral limit itself
-                    else:
-                        raise RuntimeError(f"{name}: no {mode} trim at {v}, {a_n}")
+                    else:  # filled from the neighbouring fractions below
+                        a_x[mode][i, j] = np.nan
+                        continue
                 prev = best[1]
                 a_x[mode][i, j] = best[2][0]
                 points.append(_point(name, v, best))
+    for table in a_x.values():  # a point no start solved: between its neighbours
+        for row in table:
+            bad = np.isnan(row)
+            if bad.any():
+                row[bad] = np.interp(fraction[bad], fraction[~bad], row[~bad])
     env = Envelope(
         car=name,
         v=speeds,
@@ -500,7 +584,9 @@ def _trim_for(name: str, params=None) -> _Trim:
     return _TRIMS[name]
 
 
-def top_speed(name: str, params=None, lo: float = 60.0, hi: float = 95.0) -> float:
+def top_speed(
+    name: str, params=None, lo: float = 60.0, hi: float = 95.0, tol: float = 0.01
+) -> float:
     """[m/s] where the trimmed straight-line driving limit is 0 (drive = drag)."""
     trim = _trim_for(name, params)
 
@@ -517,7 +603,7 @@ def top_speed(name: str, params=None, lo: float = 60.0, hi: float = 95.0) -> flo
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if drive(mid) > 0.0 else (lo, mid)
-        if hi - lo < 0.01:
+        if hi - lo < tol:
             break
     return 0.5 * (lo + hi)
 

@@ -54,7 +54,7 @@ def test_lateral_limit_agrees_with_ramp_steer(active, passive):
 @pytest.mark.parametrize("name, km_h", [("active", 307.8), ("passive", 302.3)])
 def test_top_speed_where_drive_equals_drag(name, km_h):
     """Top speeds of tests/test_dynamics.py's launches (307.8 / 302.3 km/h)."""
-    v = references.top_speed(name, lo=80.0, hi=88.0)
+    v = references.top_speed(name, lo=82.0, hi=87.0, tol=0.1)
     print(name, v * 3.6)
     assert abs(v * 3.6 - km_h) / km_h < 0.01
 
