@@ -500,6 +500,8 @@ def train(
       CheckpointError: no usable checkpoint on resume. TrainingError: a non-finite
         loss or parameters.
     """
+    if trainer is None or trainer.config != config:
+        trainer = Trainer(config)  # a bad track fails here, before the folder exists
     run = rundir.RunDir(run_dir).lock()
     try:
         return _train(
@@ -514,8 +516,6 @@ def _train(
     config, run, resume, progress, stop_after_iterations, trainer, command, overwrite
 ):
     """:func:`train` in a run directory that this process holds."""
-    if trainer is None or trainer.config != config:
-        trainer = Trainer(config)
     eval_steps = None
     if resume:
         if overwrite:
