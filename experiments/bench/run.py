@@ -5,7 +5,8 @@ prints one table (also written to ``experiments/bench/RESULTS.md`` and
 ``experiments/bench/RESULTS.json`` with the CPU model, core count, load averages and
 package versions):
 
-* env agent steps/s at 1, 64, 512, 2048 and 8192 envs for each car: the jitted
+* env agent steps/s at 1, 64, 512, 2048 and 8192 envs (the first ``--cars``; the
+  others at 2048): the jitted
   ``lax.scan`` of agent steps of the auto-resetting batched env (``wrappers.wrap``),
   random starts, uniform random actions in [-1, 1]; and, at 2048 envs, the physics
   alone (25 ``dynamics.step`` per agent step), the lidar alone (one scan per car at the
@@ -45,6 +46,9 @@ ROOT = Path(__file__).resolve().parents[2]
 BENCH = Path(__file__).resolve().parent
 BASELINE = "6801fbf"  # the last commit before the throughput issue was filed
 SUBSTEPS = 25  # physics steps per agent step (0.05 s at 500 Hz)
+# Env steps of the end-to-end training runs: the cpu preset (65,536 per iteration at
+# 2048 envs) for about a minute; the paper preset (49,152 per iteration) for 5.
+TRAIN_STEPS = {"cpu": 1_048_576, "paper": 245_760}
 
 
 # -- measurements, each run in a fresh process (``--worker``) -------------------------
@@ -471,7 +475,7 @@ def run_all(args) -> dict:
     s, r = args.steps, args.repeats
     print("env agent steps/s (this checkout)")
     for car in args.cars:
-        for envs in args.envs:
+        for envs in args.envs if car == args.cars[0] else [n]:
             spec = {"kind": "env", "car": car, "envs": envs, "steps": s, "repeats": r}
             today["env"][(car, envs)] = measure(ROOT, spec, log)
     print(f"parts at {n} envs")
@@ -511,7 +515,8 @@ def run_all(args) -> dict:
                     "repeats": max(1, r - 1),
                 }
                 train[(name, preset, "loop")] = measure(root, spec, log)
-                e2e = train_end_to_end(root, preset, n, args.train_steps)
+                steps = args.train_steps.get(preset, TRAIN_STEPS.get(preset, 1_000_000))
+                e2e = train_end_to_end(root, preset, n, steps)
                 log.append(e2e)
                 print(f"  {name} {preset} end to end: {_brief(e2e)}", flush=True)
                 train[(name, preset, "end_to_end")] = e2e
@@ -538,7 +543,7 @@ def table(args, today, side, results, train) -> list[list[str]]:
 
     base = side.get("baseline", {})
     for car in args.cars:
-        for envs in args.envs:
+        for envs in args.envs if car == args.cars[0] else [args.at]:
             now = _rate(today["env"][(car, envs)], "agent_steps_per_s")
             then = None
             if envs == args.at:
@@ -656,9 +661,10 @@ def main() -> None:
     p.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     p.add_argument(
         "--train-steps",
-        type=int,
-        default=1_000_000,
-        help="env steps of each end-to-end training run",
+        nargs="+",
+        default=[],
+        metavar="PRESET=STEPS",
+        help=f"env steps of each end-to-end training run (default {TRAIN_STEPS})",
     )
     p.add_argument(
         "--out",
@@ -666,6 +672,12 @@ def main() -> None:
         help="results path without suffix (.md and .json are written)",
     )
     args = p.parse_args()
+    try:
+        args.train_steps = {
+            k: int(v) for k, v in (item.split("=", 1) for item in args.train_steps)
+        }
+    except ValueError:
+        p.error("--train-steps expects PRESET=STEPS, e.g. paper=245760")
     if args.worker:
         worker(args.worker)
         return
