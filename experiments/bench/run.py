@@ -44,6 +44,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = Path(__file__).resolve().parent
+sys.path.insert(0, str(BENCH))  # the other bench scripts' helpers
+from dynamics import cpu_name  # noqa: E402  experiments/bench/dynamics.py
+
 BASELINE = "6801fbf"  # the last commit before the throughput issue was filed
 SUBSTEPS = 25  # physics steps per agent step (0.05 s at 500 Hz)
 # Env steps of the end-to-end training runs: the cpu preset (65,536 per iteration at
@@ -56,15 +59,9 @@ TRAIN_STEPS = {"cpu": 1_048_576, "paper": 245_760}
 
 
 def _best_of(fn, *args, repeats: int) -> float:
-    import jax
+    from env import best_of  # experiments/bench/env.py
 
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return best_of(fn, *args, repeats=repeats)
 
 
 def measure_env(car: str, envs: int, steps: int, repeats: int) -> dict:
@@ -264,17 +261,6 @@ def worker(spec: str) -> None:
 
 def load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def versions() -> dict:
