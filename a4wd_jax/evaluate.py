@@ -28,6 +28,11 @@ lap starts elsewhere.
 
 The best of some 200 evaluations is an optimistic estimate of a policy's lap: report
 the ``latest`` lap beside it.
+
+``python -m a4wd_jax.evaluate --controller classical --car active|passive|fixed_split
+[--track NAME]`` drives the classical controller of :mod:`a4wd_jax.baselines` (race
+line, QSS speed profile, torque vectoring for the active car) instead of a policy: no
+run directory, the same files (default ``--out classical_CAR``), the same summary.
 """
 
 from __future__ import annotations
@@ -135,19 +140,7 @@ def evaluate(
     rows = []
     for i in range(laps):
         lap = trainer.evaluate(params, obs_stats, seed=i)
-        tel = lap["telemetry"]
-        path = out / f"lap_{i}.npz"
-        analysis.save_telemetry(path, tel, trainer.config.car)
-        stats = analysis.lap_summary(tel) if tel["time"].size else {}
-        rows.append(
-            {
-                "lap": i,
-                "file": path.name,
-                **lap["summary"],
-                "top_speed": stats.get("top_speed", float("nan")),
-                "peak_combined_g": stats.get("peak_combined_g", float("nan")),
-            }
-        )
+        rows.append(_write_lap(out, i, lap, trainer.config.car))
     summary = {
         "run_dir": str(run_dir),
         "checkpoint": label,
@@ -157,10 +150,74 @@ def evaluate(
         "iteration": int(meta.get("iteration", -1)),
         "laps": rows,
     }
+    _write_summary(out, summary)
+    return summary
+
+
+CONTROLLERS = ("classical",)
+
+
+def evaluate_controller(
+    car: str,
+    controller: str = "classical",
+    track: str = "brondehach",
+    laps: int = 1,
+    out: str | Path | None = None,
+) -> dict:
+    """Drive ``laps`` episodes of a controller of :mod:`a4wd_jax.baselines`, write
+    the telemetry and the summary as :func:`evaluate` does; return the summary."""
+    from a4wd_jax import baselines, cars
+    from a4wd_jax.env import make_env
+    from a4wd_jax.train import episode_result
+
+    if controller not in CONTROLLERS:
+        raise ValueError(
+            f"controller must be one of {list(CONTROLLERS)}, got {controller!r}"
+        )
+    cars.kind(car)  # ValueError naming the kinds
+    out = Path(out) if out is not None else Path(f"{controller}_{car}")
+    env = make_env(car=car, track=track)
+    plan = baselines.make_plan(car, env.track)
+    run = jax.jit(lambda key: baselines.drive_classical(env, plan, key))
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(laps):
+        lap = episode_result(env, *jax.device_get(run(jax.random.PRNGKey(i))))
+        rows.append(_write_lap(out, i, lap, car))
+    summary = {"controller": controller, "car": car, "track": track, "laps": rows}
+    _write_summary(out, summary)
+    return summary
+
+
+def _write_lap(out: Path, i: int, lap: dict, car: str) -> dict:
+    """Save lap ``i``'s telemetry; its summary row."""
+    tel = lap["telemetry"]
+    path = out / f"lap_{i}.npz"
+    analysis.save_telemetry(path, tel, car)
+    stats = analysis.lap_summary(tel) if tel["time"].size else {}
+    return {
+        "lap": i,
+        "file": path.name,
+        **lap["summary"],
+        "top_speed": stats.get("top_speed", float("nan")),
+        "peak_combined_g": stats.get("peak_combined_g", float("nan")),
+    }
+
+
+def _write_summary(out: Path, summary: dict) -> None:
     (out / "summary.json").write_text(
         json.dumps(analysis.json_safe(summary), indent=2, allow_nan=False)
     )
-    return summary
+
+
+def _print_laps(summary: dict) -> None:
+    for row in summary["laps"]:
+        lap = f"{row['lap_time']:.2f} s" if row["finished"] else "not finished"
+        print(
+            f"lap {row['lap']}: {lap}, {row['distance']:.0f} m, {row['reason']}, "
+            f"top {row['top_speed'] * 3.6:.0f} km/h, "
+            f"peak {row['peak_combined_g']:.2f} g"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         description="Drive deterministic laps with a run's checkpoint and save the "
         "telemetry (.npz) and a summary (JSON).",
     )
-    p.add_argument("run_dir", help="training run directory (config.json, checkpoint)")
+    p.add_argument(
+        "run_dir", nargs="?", help="training run directory (config.json, checkpoint)"
+    )
     p.add_argument(
         "--checkpoint",
         default="best",
@@ -177,23 +236,36 @@ def main(argv: list[str] | None = None) -> int:
         ".msgpack policy or a folder holding one",
     )
     p.add_argument("--laps", type=int, default=1, help="number of laps (default 1)")
-    p.add_argument("--out", help="output folder (default RUN_DIR/evaluation)")
+    p.add_argument(
+        "--out", help="output folder (default RUN_DIR/evaluation, or CONTROLLER_CAR)"
+    )
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        help="drive this controller of a4wd_jax.baselines instead of a policy",
+    )
+    p.add_argument("--car", help="with --controller: active, passive or fixed_split")
+    p.add_argument("--track", default="brondehach", help="with --controller")
     args = p.parse_args(argv)
     if args.laps < 1:
         p.error("--laps must be >= 1")
+    if args.controller is None and args.run_dir is None:
+        p.error("give a run directory, or --controller with --car")
+    if args.controller is not None and (args.run_dir is not None or args.car is None):
+        p.error("--controller takes --car and no run directory")
     try:
-        summary = evaluate(args.run_dir, args.checkpoint, args.laps, args.out)
+        if args.controller is not None:
+            summary = evaluate_controller(
+                args.car, args.controller, args.track, args.laps, args.out
+            )
+            print(f"{args.controller} controller, {args.car} car, {args.track}")
+        else:
+            summary = evaluate(args.run_dir, args.checkpoint, args.laps, args.out)
+            print(f"{summary['checkpoint']} policy, {summary['env_steps']} env steps")
     except (OSError, ValueError, TypeError, KeyError) as e:  # CheckpointError too
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"{summary['checkpoint']} policy, {summary['env_steps']} env steps")
-    for row in summary["laps"]:
-        lap = f"{row['lap_time']:.2f} s" if row["finished"] else "not finished"
-        print(
-            f"lap {row['lap']}: {lap}, {row['distance']:.0f} m, {row['reason']}, "
-            f"top {row['top_speed'] * 3.6:.0f} km/h, "
-            f"peak {row['peak_combined_g']:.2f} g"
-        )
+    _print_laps(summary)
     return 0
 
 

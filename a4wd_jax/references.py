@@ -628,6 +628,31 @@ def cache_dir() -> pathlib.Path:
     )
 
 
+SHIPPED_DIR = pathlib.Path(__file__).resolve().parent / "data"  # the package's tables
+
+
+def envelope_file(name: str, key: str) -> str:
+    """The file name of car ``name``'s envelope with parameter hash ``key``."""
+    return f"envelope-{name}-{key}.npz"
+
+
+def save_envelope(env: Envelope, path) -> None:
+    """Write ``env`` to ``path`` atomically (a temporary file, then a rename)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(
+        tmp,
+        v=env.v,
+        fraction=env.fraction,
+        a_y_max=env.a_y_max,
+        a_y=env.a_y,
+        a_x_max=env.a_x_max,
+        a_x_min=env.a_x_min,
+    )
+    os.replace(tmp, path)
+
+
 def envelope(
     name: str,
     speeds=SPEEDS,
@@ -637,31 +662,24 @@ def envelope(
 ) -> Envelope:
     """The car's envelope, cached in memory and on disk by its parameters' hash.
 
-    The key covers every parameter leaf, the grid and :data:`ENVELOPE_VERSION`, so a
-    changed car or grid recomputes instead of reading a stale file.
+    Looked up in the package's shipped tables (:data:`SHIPPED_DIR`, the default
+    grid of the three cars, written by ``experiments/envelope_figure.py``), then in
+    :func:`cache_dir`, else trimmed and written there. The key covers every parameter
+    leaf, the grid and :data:`ENVELOPE_VERSION`, so a changed car or grid recomputes
+    instead of reading a stale file.
     """
     key = params_key(name, params, speeds=tuple(speeds), n_lateral=n_lateral)
     if key in _MEMORY:
         return _MEMORY[key]
-    path = cache_dir() / f"envelope-{name}-{key}.npz"
-    if disk and path.exists():
-        d = np.load(path)
+    file = envelope_file(name, key)
+    found = [d / file for d in (SHIPPED_DIR, cache_dir()) if (d / file).exists()]
+    if disk and found:
+        d = np.load(found[0])
         env = Envelope(car=name, **{k: d[k] for k in d.files})
     else:
         env = compute_envelope(name, speeds, n_lateral, params)
         if disk:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(
-                tmp,
-                v=env.v,
-                fraction=env.fraction,
-                a_y_max=env.a_y_max,
-                a_y=env.a_y,
-                a_x_max=env.a_x_max,
-                a_x_min=env.a_x_min,
-            )
-            os.replace(tmp, path)
+            save_envelope(env, cache_dir() / file)
     _MEMORY[key] = env
     return env
 

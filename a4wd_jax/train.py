@@ -199,15 +199,7 @@ class Trainer:
 
     def turns(self):
         """The track's turns for lap analysis (brondehach's table, else detected)."""
-        if not hasattr(self, "_turns"):
-            from a4wd_jax import track as trk
-
-            a = trk.to_numpy(self.env.track)
-            self._turns = analysis.turns_for(
-                self.env.track.name, a["curvature"], float(a["length"])
-            )
-            self._length = float(a["length"])
-        return self._turns, self._length
+        return track_turns(self.env.track)
 
     def evaluate(self, params, obs_stats, seed: int = 0) -> dict:
         """Drive one deterministic lap; returns the telemetry and a summary.
@@ -215,28 +207,46 @@ class Trainer:
         The summary has the lap (finished, lap time, distance, steps, reason) and the
         wheel-usage figures of :func:`a4wd_jax.analysis.wheel_usage_row`.
         """
-        telemetry, metrics, alive = jax.device_get(
+        episode = jax.device_get(
             self._eval(params, obs_stats, jax.random.PRNGKey(seed))
         )
-        keep = np.asarray(alive, bool)
-        telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
-        metrics = {k: np.asarray(v)[keep] for k, v in metrics.items()}
-        lap = telemetry["lap_time"][-1] if keep.any() else float("nan")
-        reasons = [k for k, v in metrics.items() if k.startswith("term_") and v[-1] > 0]
-        summary = {
-            "finished": bool(np.isfinite(lap)),
-            "lap_time": float(lap),
-            "distance": float(telemetry["episode_distance"][-1]) if keep.any() else 0.0,
-            "steps": int(keep.sum()),
-            "reason": reasons[0] if reasons else "time_limit",
-        }
-        if keep.any():
-            turns, length = self.turns()
-            labels = analysis.label_phases(telemetry, turns, length)
-            wheel_y = np.asarray(self.env.params.wheel_y)
-            usage = analysis.wheel_usage(telemetry, labels, wheel_y)
-            summary.update(analysis.wheel_usage_row(usage))
-        return {"telemetry": telemetry, "summary": summary}
+        return episode_result(self.env, *episode)
+
+
+def track_turns(track) -> tuple:
+    """(turns, length) of a track for lap analysis (brondehach's table, else
+    detected from the curvature)."""
+    from a4wd_jax import track as trk
+
+    a = trk.to_numpy(track)
+    length = float(a["length"])
+    return analysis.turns_for(track.name, a["curvature"], length), length
+
+
+def episode_result(env, telemetry, metrics, alive) -> dict:
+    """Telemetry (the steps that count, numpy) and summary of one episode of ``env``
+    (:func:`a4wd_jax.wrappers.run_episode`'s output): finished, lap time, distance,
+    steps, termination reason, and the wheel-usage figures of
+    :func:`a4wd_jax.analysis.wheel_usage_row`."""
+    keep = np.asarray(alive, bool)
+    telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
+    metrics = {k: np.asarray(v)[keep] for k, v in metrics.items()}
+    lap = telemetry["lap_time"][-1] if keep.any() else float("nan")
+    reasons = [k for k, v in metrics.items() if k.startswith("term_") and v[-1] > 0]
+    summary = {
+        "finished": bool(np.isfinite(lap)),
+        "lap_time": float(lap),
+        "distance": float(telemetry["episode_distance"][-1]) if keep.any() else 0.0,
+        "steps": int(keep.sum()),
+        "reason": reasons[0] if reasons else "time_limit",
+    }
+    if keep.any():
+        turns, length = track_turns(env.track)
+        labels = analysis.label_phases(telemetry, turns, length)
+        wheel_y = np.asarray(env.params.wheel_y)
+        usage = analysis.wheel_usage(telemetry, labels, wheel_y)
+        summary.update(analysis.wheel_usage_row(usage))
+    return {"telemetry": telemetry, "summary": summary}
 
 
 # ------------------------------------------------------------------------------------

@@ -3,9 +3,11 @@
     python experiments/envelope_figure.py     # docs/envelopes.png + the numbers
 
 Trims each car's envelope from its own model (a4wd_jax.references; cached under
-$A4WD_CACHE or ~/.cache/a4wd_jax by the car's parameters), plots the g-g diagrams at
-a few speeds with the three cars overlaid, and prints the checks (lateral limit at
-30 m/s, top speeds) and the QSS standing-start and flying laps on the race line.
+$A4WD_CACHE or ~/.cache/a4wd_jax by the car's parameters), ships the tables with the
+package (a4wd_jax/data/envelope-CAR-HASH.npz, read before the cache), plots the g-g
+diagrams at a few speeds with the three cars overlaid, and prints the checks (lateral
+limit at 30 m/s, top speeds) and the QSS standing-start and flying laps on the race
+line.
 """
 
 import pathlib
@@ -30,6 +32,15 @@ def main():
         t0 = time.time()
         envs[name] = references.envelope(name)
         print(f"{name}: envelope in {time.time() - t0:.0f} s")
+        # Ship the table with the package, so that a fresh clone need not trim it.
+        key = references.params_key(
+            name, speeds=references.SPEEDS, n_lateral=references.N_LATERAL
+        )
+        shipped = references.SHIPPED_DIR / references.envelope_file(name, key)
+        for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
+            if old != shipped:
+                old.unlink()
+        references.save_envelope(envs[name], shipped)
     fig, axes = plt.subplots(1, len(SHOW), figsize=(4 * len(SHOW), 4.4), sharey=True)
     for ax, v in zip(axes, SHOW, strict=True):
         for name, colour in CARS.items():

@@ -1,0 +1,138 @@
+"""The classical controller (issue 12, SPEC §7): its stages against hand
+calculations, and its laps against the QSS reference."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from a4wd_jax import baselines, cars, evaluate, make_env, references
+from a4wd_jax.baselines import ClassicalGains
+
+PARAMS = cars.make("active")
+
+
+def test_allocation_splits_by_load_and_makes_the_yaw_moment():
+    fz = jnp.array([3000.0, 3000.0, 2000.0, 2000.0])
+    grip = jnp.full(4, 1e5)
+    even = baselines.allocate(1000.0, 0.0, fz, grip, PARAMS)
+    np.testing.assert_allclose(even, [300.0, 300.0, 200.0, 200.0], rtol=1e-6)
+    # 500 N m: the front axle (60 % of the load) takes 300 N m over its 1.68 m
+    # track, the rear 200 N m over 1.60 m; + on the right wheels.
+    f = baselines.allocate(1000.0, 500.0, fz, grip, PARAMS)
+    df, dr = 300.0 / 1.68, 200.0 / 1.60
+    np.testing.assert_allclose(
+        f, [300.0 - df, 300.0 + df, 200.0 - dr, 200.0 + dr], rtol=1e-5
+    )
+    y = np.asarray(PARAMS.wheel_y)
+    assert float(jnp.sum(f)) == pytest.approx(1000.0, rel=1e-5)
+    assert float(np.sum(-y * np.asarray(f))) == pytest.approx(500.0, rel=1e-5)
+
+
+def test_allocation_keeps_each_wheel_within_its_grip():
+    fz = jnp.array([3000.0, 3000.0, 2000.0, 2000.0])
+    grip = jnp.array([100.0, 400.0, 150.0, 50.0])
+    f = baselines.allocate(-5000.0, 0.0, fz, grip, PARAMS)
+    np.testing.assert_allclose(f, -grip)
+
+
+def test_slip_cut_acts_only_beyond_the_limit_in_the_torque_direction():
+    torque = jnp.array([100.0, 100.0, -100.0, -100.0])
+    slip = jnp.array([0.1, 0.165, -0.165, 0.3])
+    cut = baselines.slip_cut(torque, slip, 0.15, ClassicalGains(k_slip=4.0))
+    # 0.165 is 10 % beyond 0.15: 1 - 4 x 0.1; a braking wheel spinning forward
+    # (slip > 0) is not cut.
+    np.testing.assert_allclose(cut, [1.0, 0.6, 0.6, 1.0], rtol=1e-5)
+    deep = baselines.slip_cut(
+        torque, jnp.array([1.0, 1.0, -1.0, -1.0]), 0.15, ClassicalGains()
+    )
+    np.testing.assert_allclose(deep, [0.2, 0.2, 0.2, 0.2])
+
+
+def test_yaw_rate_reference_and_its_cap():
+    # L = 1.313 + 1.287 = 2.6 m: v delta / L, capped at a_y / v.
+    r = baselines.yaw_rate_reference(0.05, 20.0, PARAMS, ClassicalGains(), 100.0)
+    assert float(r) == pytest.approx(20.0 * 0.05 / 2.6, rel=1e-5)
+    capped = baselines.yaw_rate_reference(0.05, 20.0, PARAMS, ClassicalGains(), 5.0)
+    assert float(capped) == pytest.approx(0.25, rel=1e-6)
+    k = ClassicalGains(understeer=0.002)
+    r = baselines.yaw_rate_reference(0.05, 20.0, PARAMS, k, 100.0)
+    assert float(r) == pytest.approx(1.0 / (2.6 + 0.8), rel=1e-5)
+
+
+def test_one_pedal_is_the_smallest_wheel_ratio():
+    full = jnp.full(4, 1000.0)
+    drive = baselines.pedal_action(
+        jnp.array([100.0, 200.0, 300.0, 400.0]), full, PARAMS
+    )
+    assert float(drive) == pytest.approx(0.1, rel=1e-6)
+    brake = baselines.pedal_action(
+        jnp.array([-1000.0, -1000.0, -500.0, -500.0]), full, PARAMS
+    )
+    # brakes 5848.2 (front) and 2163.15 N m (rear): the front ratio is smaller.
+    assert float(brake) == pytest.approx(-1000.0 / 5848.2, rel=1e-5)
+
+
+def test_torque_action_maps_drive_to_the_motor_limit_and_brake_to_the_brakes():
+    omega = jnp.zeros(4)  # below the base speed: the peak torque 1470.2 N m
+    act = baselines.torque_action(
+        jnp.array([735.1, 2000.0, -1081.6, -9000.0]), omega, PARAMS
+    )
+    np.testing.assert_allclose(act, [0.5, 1.0, -1081.6 / 2163.15, -1.0], rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def brondehach():
+    return make_env("active", "brondehach").track
+
+
+@pytest.mark.parametrize("car", cars.KINDS)
+def test_the_classical_controller_laps_within_8_percent_of_the_qss_lap(car, brondehach):
+    """Issue 12's target: a standing-start lap within 8 % of the car's QSS lap."""
+    env = make_env(car, "brondehach")
+    plan = baselines.make_plan(car, brondehach)
+    run = jax.jit(lambda k: baselines.drive_classical(env, plan, k))
+    tel, metrics, alive = jax.device_get(run(jax.random.PRNGKey(0)))
+    alive = np.asarray(alive, bool)
+    assert np.asarray(metrics["term_finish"])[alive][-1] > 0
+    lap = float(np.asarray(tel["lap_time"])[alive][-1])
+    qss = references.qss_lap(car)["standing"]["lap_time"]
+    assert qss < lap < 1.08 * qss, (lap, qss)
+    assert np.all(np.isfinite(np.asarray(tel["speed"])[alive]))
+
+
+def test_evaluate_drives_the_controller_without_a_run(tmp_path, capsys):
+    rc = evaluate.main(
+        ["--controller", "classical", "--car", "fixed_split", "--out", str(tmp_path)]
+    )
+    assert rc == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["car"] == "fixed_split" and summary["laps"][0]["finished"]
+    from a4wd_jax import analysis
+
+    tel, car = analysis.load_telemetry(tmp_path / "lap_0.npz")
+    assert car == "fixed_split" and tel["time"].size == summary["laps"][0]["steps"]
+    assert "classical controller, fixed_split car" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--controller", "classical"], "--car"),
+        (["--controller", "classical", "--car", "active", "some_run"], "no run"),
+        ([], "run directory"),
+    ],
+)
+def test_evaluate_refuses_a_half_given_controller(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        evaluate.main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_evaluate_names_an_unknown_car(capsys):
+    rc = evaluate.main(["--controller", "classical", "--car", "tricycle"])
+    assert rc == 2 and "tricycle" in capsys.readouterr().err
