@@ -25,7 +25,9 @@ package versions):
   for this checkout and the baseline.
 
 The protocol is fixed (random starts, uniform random actions, auto-reset included);
-timings are the best of ``--repeats`` calls after a compiling warm-up. Run it in a
+timings are the best of ``--repeats`` calls after a compiling warm-up, except the
+training iteration's: the mean of ``LOOP_ITERATIONS`` consecutive iterations of
+staggered envs (one iteration's cost varies with the episodes' phases). Run it in a
 quiet window: the load averages are recorded before and after every measurement.
 """
 
@@ -52,6 +54,8 @@ SUBSTEPS = 25  # physics steps per agent step (0.05 s at 500 Hz)
 # Env steps of the end-to-end training runs: the cpu preset (65,536 per iteration at
 # 2048 envs) for about a minute; the paper preset (49,152 per iteration) for 5.
 TRAIN_STEPS = {"cpu": 1_048_576, "paper": 245_760}
+# Consecutive compiled iterations averaged per preset (paper: ~40 s each here).
+LOOP_ITERATIONS = {"cpu": 8, "paper": 2}
 
 
 # -- measurements, each run in a fresh process (``--worker``) -------------------------
@@ -151,26 +155,13 @@ def measure_reset(envs: int, repeats: int) -> dict:
     return {"resets_per_s": envs / _best_of(reset, keys, repeats=repeats)}
 
 
-def measure_train_loop(preset: str, envs: int, repeats: int) -> dict:
-    """Env steps/s of the compiled training iteration (rollout, GAE, every epoch)."""
-    import jax
+def measure_train_loop(preset: str, envs: int, iterations: int) -> dict:
+    """Env steps/s of the compiled training iteration (rollout, GAE, every epoch):
+    the mean over consecutive iterations of staggered envs (bench/train.py)."""
+    from train import loop_rate  # experiments/bench/train.py
 
-    from a4wd_jax import config as cfg
-    from a4wd_jax import train
-
-    config = cfg.preset(preset, num_envs=envs, stagger_steps=0)
-    trainer = train.Trainer(config)
-    ts = trainer.init(0)
-    ts, _ = trainer.run(ts)  # compile (the state is donated: keep the new one)
-    jax.block_until_ready(ts)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        ts, _ = trainer.run(ts)
-        jax.block_until_ready(ts)
-        best = min(best, time.perf_counter() - t0)
-    steps = config.iterations_per_call * config.batch_size
-    return {"env_steps_per_s": steps / best, "batch_size": config.batch_size}
+    rate, config = loop_rate(preset, envs, iterations)
+    return {"env_steps_per_s": rate, "batch_size": config.batch_size}
 
 
 def measure_brax(envs: int, iterations: int) -> dict:
@@ -498,7 +489,7 @@ def run_all(args) -> dict:
                     "kind": "train_loop",
                     "preset": preset,
                     "envs": n,
-                    "repeats": max(1, r - 1),
+                    "iterations": LOOP_ITERATIONS.get(preset, 3),
                 }
                 train[(name, preset, "loop")] = measure(root, spec, log)
                 steps = args.train_steps.get(preset, TRAIN_STEPS.get(preset, 1_000_000))

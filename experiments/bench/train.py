@@ -4,8 +4,9 @@
 this machine:
 
 * env steps/s of the whole compiled training iteration (rollout of all envs, GAE,
-  every epoch and minibatch) for each preset at ``--envs`` envs (best of ``--repeats``
-  calls after a compiling warm-up);
+  every epoch and minibatch) for each preset at ``--envs`` envs (the mean over
+  ``--iterations`` consecutive calls after a compiling warm-up, envs staggered as in
+  training: `loop_rate`);
 * the update phase alone for the ``paper`` network (one epoch over a rollout of
   49,152 samples in minibatches of 512), its FLOP rate, and that rate as a fraction of
   this CPU's float32 matrix-multiply rate (a 2048 x 2048 ``jnp.dot``). FLOPs are
@@ -38,19 +39,26 @@ def timed(fn, *args, repeats: int):
     return best, out
 
 
-def loop_rate(preset: str, envs: int, repeats: int) -> tuple[float, cfg.TrainConfig]:
-    config = cfg.preset(preset, num_envs=envs, stagger_steps=0)
+def loop_rate(preset: str, envs: int, iterations: int) -> tuple[float, cfg.TrainConfig]:
+    """Env steps/s of ``iterations`` consecutive compiled iterations (their mean).
+
+    The envs are staggered as in training (the preset's ``stagger_steps``): the
+    cost of an iteration depends on where the episodes are (measured: single
+    iterations of one run vary from 14,000 to 29,000 env steps/s on this machine),
+    so one iteration, or the best of a few, is not a rate; their mean over
+    consecutive calls is.
+    """
+    config = cfg.preset(preset, num_envs=envs)
     trainer = train.Trainer(config)
     ts = trainer.init(0)
     ts, _ = trainer.run(ts)  # compile (the state is donated: keep the new one)
     jax.block_until_ready(ts)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    t0 = time.perf_counter()
+    for _ in range(iterations):
         ts, _ = trainer.run(ts)
-        jax.block_until_ready(ts)
-        best = min(best, time.perf_counter() - t0)
-    return config.iterations_per_call * config.batch_size / best, config
+    jax.block_until_ready(ts)
+    dt = time.perf_counter() - t0
+    return iterations * config.iterations_per_call * config.batch_size / dt, config
 
 
 def matmul_rate(n: int = 2048, repeats: int = 5) -> float:
@@ -99,6 +107,7 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=2048)
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--iterations", type=int, default=8)
     args = parser.parse_args()
     print(
         f"machine: {cpu_name()}, {os.cpu_count()} CPUs, jax {jax.__version__} on "
@@ -106,7 +115,7 @@ def main() -> None:
     )
     print(f"\n{'preset':>7} {'envs':>6} {'samples/iter':>13} {'env steps/s':>12}")
     for name in args.presets:
-        rate, config = loop_rate(name, args.envs, args.repeats)
+        rate, config = loop_rate(name, args.envs, args.iterations)
         print(f"{name:>7} {args.envs:>6} {config.batch_size:>13,} {rate:>12,.0f}")
     mm = matmul_rate()
     up, dt = update_rate(args.repeats)
