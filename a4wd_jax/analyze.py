@@ -21,6 +21,9 @@ Writes to ``--out`` (default ``RUN_DIR/analysis`` or ``<npz folder>/analysis``):
   and by the left-right torque difference ``(FL + RL) - (FR + RR)``;
 * ``learning_curve.png``: explored and exploited lap times against env steps (run
   directories only);
+* with ``--qss``, each lap figure's speed panel also shows the car's quasi-steady-state
+  lap on the race line (:func:`a4wd_jax.references.qss_telemetry`) and
+  ``analysis.json`` the lap's ratio to it;
 * ``analysis.json``: the numbers behind every figure (:func:`a4wd_jax.analysis.analyse`
   per source, the per-phase combined-g gain of the first source over each other one,
   the learning-curve milestones, the turn table, the figure files).
@@ -188,8 +191,9 @@ def _save(fig, path: Path) -> Path:
 # Figures
 
 
-def fig_lap(src: Source, turns, path: Path) -> Path:
-    """Steering, wheel torques, speeds and track position against distance."""
+def fig_lap(src: Source, turns, path: Path, qss: dict | None = None) -> Path:
+    """Steering, wheel torques, speeds and track position against distance (and the
+    car's QSS speed profile, if given: :func:`a4wd_jax.references.qss_telemetry`)."""
     t = src.telemetry
     s = np.asarray(t["episode_distance"], np.float64)
     net = an.net_torque(t)
@@ -208,6 +212,15 @@ def fig_lap(src: Source, turns, path: Path) -> Path:
     axes[1].set_ylabel("wheel torque\ndrive - brake [N m]")
     axes[1].legend(ncol=4, loc="upper right", fontsize=8)
     axes[2].plot(s, t["speed"] * 3.6, color="black", lw=1.4, label="CG speed")
+    if qss is not None:
+        axes[2].plot(
+            qss["episode_distance"],
+            qss["speed"] * 3.6,
+            color="0.45",
+            ls="--",
+            lw=1.2,
+            label=f"QSS {qss['lap_time'][-1]:.2f} s",
+        )
     axes[2].set_ylabel("speed [km/h]")
     axes[2].legend(ncol=5, loc="upper right", fontsize=8)
     axes[3].plot(s, t["track_pos"], color="black", lw=1)
@@ -467,13 +480,34 @@ def fig_learning(sources, path: Path) -> Path:
 # Driver
 
 
+def _qss_profiles(sources) -> dict:
+    """{(car, track name): QSS telemetry} of the sources' cars on their tracks."""
+    from a4wd_jax import raceline, references
+
+    lines, out = {}, {}
+    for src in sources:
+        key = (src.car, src.track.name)
+        if key in out:
+            continue
+        if src.track.name not in lines:
+            lines[src.track.name] = raceline.min_curvature(src.track)
+        out[key] = references.qss_telemetry(src.car, lines[src.track.name])
+    return out
+
+
 def analyze(
     specs: list[str],
     out: str | Path | None = None,
     track: str = "brondehach",
     labels: list[str] | None = None,
+    qss: bool = False,
 ) -> dict:
-    """Write every figure and ``analysis.json`` for the sources; return the JSON."""
+    """Write every figure and ``analysis.json`` for the sources; return the JSON.
+
+    With ``qss`` each source's lap figure also shows its car's QSS standing-start
+    speed profile on the race line of its track, and ``analysis.json`` has the QSS
+    lap time and the lap's ratio to it per source.
+    """
     labels = list(labels or [])
     sources = [
         load_source(spec, track, labels[i] if i < len(labels) else None)
@@ -493,10 +527,20 @@ def analyze(
         res["_envelope"] = an.gg_envelope(ay, axg)
         res["_turns"] = [asdict(t) for t in turns]
         results.append(res)
+    profiles = _qss_profiles(sources) if qss else {}
+    for src, res in zip(sources, results, strict=True):
+        if (src.car, src.track.name) in profiles:
+            ref = float(profiles[src.car, src.track.name]["lap_time"][-1])
+            lap = res["lap"]
+            res["qss"] = {
+                "standing_lap_time": ref,
+                "lap_over_qss": lap["lap_time"] / ref if lap["finished"] else None,
+            }
     figures: dict[str, str | list[str]] = {}
     for src in sources:
         slug = _slug(src.label)
-        figures[f"lap_{slug}"] = str(fig_lap(src, turns, out / f"lap_{slug}.png"))
+        ref = profiles.get((src.car, src.track.name))
+        figures[f"lap_{slug}"] = str(fig_lap(src, turns, out / f"lap_{slug}.png", ref))
         for p in fig_maps(src, turns, out):
             figures[p.stem] = str(p)
     figures["gg"] = str(fig_gg(sources, results, out / "gg.png"))
@@ -560,10 +604,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--labels", nargs="+", metavar="LABEL", help="legend labels, source first"
     )
+    p.add_argument(
+        "--qss",
+        action="store_true",
+        help="overlay each car's quasi-steady-state lap (a4wd_jax.references)",
+    )
     args = p.parse_args(argv)
     try:
         report = analyze(
-            [args.source, *args.compare], args.out, args.track, args.labels
+            [args.source, *args.compare], args.out, args.track, args.labels, args.qss
         )
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -575,6 +624,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{k} {v['mean']:.2f}" if v["mean"] is not None else f"{k} -"
             for k, v in run["phases"].items()
         )
+        ref = run.get("qss")
+        if ref is not None:
+            when += f" (QSS {ref['standing_lap_time']:.2f} s)"
         print(
             f"{label}: {when}, envelope {run['gg_envelope']['area']:.2f} g^2; "
             f"combined g: {ph}"

@@ -853,3 +853,42 @@ def qss_lap(name: str, line=None, spacing: float = 1.0, env: Envelope | None = N
         "standing": qss_profile(env, s_std, k_std, v_start=0.0),
         "flying": qss_profile(env, s, kappa, v_start=None),
     }
+
+
+def qss_telemetry(name: str, line=None, env: Envelope | None = None) -> dict:
+    """Car ``name``'s QSS standing-start lap in the telemetry format (float32, [T]).
+
+    Channels ``time, episode_distance, s, speed, vx, vy, ax, ay, lap_time``
+    (:func:`a4wd_jax.analysis.save_telemetry` writes it; ``analyze --qss`` overlays
+    it). ``episode_distance`` and ``s`` are the centre-line distances of the race
+    line's points (where each lies on the centre line's normals), so the profile
+    lines up with a lap's own distance; ``lap_time`` is inf until the last point,
+    as an episode's is until it finishes.
+    """
+    from a4wd_jax import raceline, track
+
+    if line is None:
+        line = raceline.min_curvature(track.load("brondehach"))
+    lap = qss_lap(name, line, env=env)["standing"]
+    r = line.resample(1.0)
+    centre = np.unwrap(r["centre_s"], period=line.centre_length)
+    centre = centre - centre[0]
+    s = lap["s"]
+    dist = np.interp(
+        s, np.append(r["s"], line.length), np.append(centre, line.centre_length)
+    )
+    n = len(s)
+    lap_time = np.full(n, np.inf)
+    lap_time[-1] = lap["lap_time"]
+    tel = {
+        "time": lap["t"],
+        "episode_distance": dist,
+        "s": np.mod(dist, line.centre_length),
+        "speed": lap["v"],
+        "vx": lap["v"],
+        "vy": np.zeros(n),
+        "ax": lap["a_x"],
+        "ay": lap["a_y"],
+        "lap_time": lap_time,
+    }
+    return {k: np.asarray(v, np.float32) for k, v in tel.items()}

@@ -118,6 +118,30 @@ def test_evaluate_drives_the_controller_without_a_run(tmp_path, capsys):
     assert car == "fixed_split" and tel["time"].size == summary["laps"][0]["steps"]
     assert "classical controller, fixed_split car" in capsys.readouterr().out
 
+    # The QSS overlay: analyze --qss puts the car's reference beside the lap.
+    from a4wd_jax import analyze
+
+    assert analyze.main([str(tmp_path / "lap_0.npz"), "--qss"]) == 0
+    report = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
+    ref = report["runs"]["lap_0"]["qss"]
+    qss = references.qss_lap("fixed_split")["standing"]["lap_time"]
+    assert ref["standing_lap_time"] == pytest.approx(qss, rel=1e-6)
+    lap = summary["laps"][0]["lap_time"]
+    assert ref["lap_over_qss"] == pytest.approx(lap / qss, rel=1e-6)
+
+
+def test_qss_telemetry_is_the_standing_lap_on_the_centre_line_distance():
+    tel = references.qss_telemetry("active")
+    lap = references.qss_lap("active")["standing"]
+    np.testing.assert_allclose(tel["speed"], lap["v"], rtol=1e-6)
+    assert tel["time"][-1] == pytest.approx(lap["lap_time"], rel=1e-6)
+    assert np.isinf(tel["lap_time"][:-1]).all()
+    # The standing-start lap runs from the start normal to the finish at 3900 m of
+    # the centre line: the distance channel starts at 0, ends there, and grows.
+    assert tel["episode_distance"][0] == 0.0
+    assert tel["episode_distance"][-1] == pytest.approx(3900.0, abs=1e-2)
+    assert np.all(np.diff(tel["episode_distance"]) > 0.0)
+
 
 @pytest.mark.parametrize(
     "argv, message",
