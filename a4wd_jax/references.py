@@ -892,3 +892,125 @@ def qss_telemetry(name: str, line=None, env: Envelope | None = None) -> dict:
         "lap_time": lap_time,
     }
     return {k: np.asarray(v, np.float32) for k, v in tel.items()}
+
+
+# -- laps against the envelope ---------------------------------------------------
+
+JERK_QUASI_STEADY = 10.0  # [m/s^3] a sample is quasi-steady below this jerk
+YAW_ACCEL_QUASI_STEADY = 1.0  # [rad/s^2]
+WHEEL_ACCEL_QUASI_STEADY = 2.0  # [m/s^2] rim acceleration less the body's
+V_MIN_CHECK = 5.0  # [m/s] slower samples are not checked (slip regularisation)
+
+
+def path_accelerations(telemetry: dict) -> tuple[np.ndarray, np.ndarray]:
+    """[m/s^2] (a_t, a_n): the telemetry's car-frame ``ax, ay`` rotated by the body
+    slip ``atan2(vy, vx)`` onto the path (along and across the velocity), the
+    envelope's axes."""
+    ax, ay = np.asarray(telemetry["ax"], float), np.asarray(telemetry["ay"], float)
+    vx, vy = np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float)
+    b = np.arctan2(vy, vx)
+    return ax * np.cos(b) + ay * np.sin(b), -ax * np.sin(b) + ay * np.cos(b)
+
+
+def _inside(env: Envelope, v, a_t, a_n) -> np.ndarray:
+    lat = np.abs(a_n) <= env.lateral_limit(v)
+    hi = env.drive_limit(v, a_n)
+    lo = env.brake_limit(v, a_n)
+    return lat & (a_t <= hi) & (a_t >= lo)
+
+
+def envelope_scale(env: Envelope, v, a_t, a_n, iterations: int = 40) -> np.ndarray:
+    """[-] how far each (a_t, a_n) at speed v lies from the origin relative to the
+    envelope's boundary in its direction: <= 1 inside, 1.03 is 3 % outside.
+
+    Bisection on the scale ``lam`` with ``(a_t, a_n) / lam`` on the boundary (the
+    diagram at each speed is star-shaped about the origin below the top speed);
+    ``nan`` where the origin itself is outside (above the top speed).
+    """
+    v, a_t, a_n = (np.atleast_1d(np.asarray(x, float)) for x in (v, a_t, a_n))
+    lo = np.full(v.shape, 1e-3)
+    hi = np.full(v.shape, 1e3)
+    for _ in range(iterations):
+        mid = np.sqrt(lo * hi)
+        ok = _inside(env, v, a_t / mid, a_n / mid)
+        hi = np.where(ok, mid, hi)
+        lo = np.where(ok, lo, mid)
+    origin = _inside(env, v, np.zeros_like(v), np.zeros_like(v))
+    return np.where(origin, hi, np.nan)
+
+
+def _rate(x, t) -> np.ndarray:
+    """d x / d t per sample: the larger of the backward and the forward difference
+    (a central difference misses a value that zig-zags from step to step)."""
+    x = np.asarray(x, float)
+    d = np.diff(x, axis=0) / np.diff(t).reshape((-1,) + (1,) * (x.ndim - 1))
+    edge = np.zeros((1,) + x.shape[1:])
+    back, fwd = np.concatenate([edge, d]), np.concatenate([d, edge])
+    return np.where(np.abs(back) > np.abs(fwd), back, fwd)
+
+
+def quasi_steady(
+    telemetry: dict,
+    jerk: float = JERK_QUASI_STEADY,
+    yaw_accel: float = YAW_ACCEL_QUASI_STEADY,
+    wheel_accel: float = WHEEL_ACCEL_QUASI_STEADY,
+) -> np.ndarray:
+    """[T] bool: the samples where the trim's conditions nearly hold.
+
+    At >= :data:`V_MIN_CHECK`, not the first or last sample, with the rates of
+    :func:`_rate`:
+
+    * both path accelerations changing by less than ``jerk``;
+    * the yaw rate changing by less than ``yaw_accel`` (the trim has ``Mz = 0``);
+    * each wheel's rim accelerating with the body, ``|d(omega R)/dt - dv/dt| <
+      wheel_accel`` (the trim's slips are constant): a wheel that spins down hands
+      its rotational energy to the road, so ``a_t`` can exceed the steady limit by
+      ``I |d omega/dt| / (R m)`` for a moment (0.15 g for all four wheels losing a
+      slip of 0.04 in one agent step at 50 m/s).
+    """
+    t = np.asarray(telemetry["time"], float)
+    if t.size < 3:
+        return np.zeros(t.shape, bool)
+    a_t, a_n = path_accelerations(telemetry)
+    speed = np.hypot(
+        np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float)
+    )
+    ok = (np.abs(_rate(a_t, t)) < jerk) & (np.abs(_rate(a_n, t)) < jerk)
+    ok &= np.abs(_rate(telemetry["yaw_rate"], t)) < yaw_accel
+    if "wheel_speed" in telemetry:
+        rim = _rate(telemetry["wheel_speed"], t)  # [T, 4] m/s^2
+        body = _rate(speed, t)
+        ok &= np.max(np.abs(rim - body[:, None]), axis=1) < wheel_accel
+    ok[[0, -1]] = False
+    return ok & (speed >= V_MIN_CHECK)
+
+
+def lap_outside_envelope(
+    env: Envelope, telemetry: dict, tolerance: float = 0.03
+) -> dict:
+    """The second validation of an envelope (issue 12): a lap's quasi-steady samples
+    (:func:`quasi_steady`) against the car's envelope (:func:`envelope_scale`).
+
+    Returns:
+      dict: ``checked`` (quasi-steady samples below the top speed), ``outside``
+      (those beyond ``1 + tolerance``), ``max_scale`` and its ``speed``.
+    """
+    keep = quasi_steady(telemetry)
+    a_t, a_n = path_accelerations(telemetry)
+    speed = np.hypot(
+        np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float)
+    )
+    scale = envelope_scale(env, speed[keep], a_t[keep], a_n[keep])
+    finite = np.isfinite(scale) & keep[keep]
+    if not finite.any():
+        return {"checked": 0, "outside": 0, "max_scale": nan, "speed": nan}
+    worst = int(np.argmax(np.where(finite, scale, -np.inf)))
+    return {
+        "checked": int(finite.sum()),
+        "outside": int(np.sum(scale[finite] > 1.0 + tolerance)),
+        "max_scale": float(scale[worst]),
+        "speed": float(speed[keep][worst]),
+    }
+
+
+nan = float("nan")

@@ -103,6 +103,11 @@ def test_the_classical_controller_laps_within_8_percent_of_the_qss_lap(car, bron
     qss = references.qss_lap(car)["standing"]["lap_time"]
     assert qss < lap < 1.08 * qss, (lap, qss)
     assert np.all(np.isfinite(np.asarray(tel["speed"])[alive]))
+    # The envelope's second validation on this lap: no quasi-steady sample more
+    # than 3 % outside it (and the lap has plenty of such samples).
+    tel = {k: np.asarray(v)[alive] for k, v in tel.items()}
+    check = references.lap_outside_envelope(references.envelope(car), tel)
+    assert check["checked"] > 500 and check["outside"] == 0, check
 
 
 def test_evaluate_drives_the_controller_without_a_run(tmp_path, capsys):
@@ -160,3 +165,60 @@ def test_evaluate_refuses_a_half_given_controller(argv, message, capsys):
 def test_evaluate_names_an_unknown_car(capsys):
     rc = evaluate.main(["--controller", "classical", "--car", "tricycle"])
     assert rc == 2 and "tricycle" in capsys.readouterr().err
+
+
+def test_envelope_scale_is_one_on_the_boundary_and_linear_inside():
+    env = references.envelope("active")
+    v = float(env.v[6])  # a grid speed: the boundary is a table value there
+    top = env.a_x_max[6, 0]
+    for frac in (1.0, 0.5, 1.2):
+        scale = references.envelope_scale(env, v, frac * top, 0.0)
+        assert float(scale[0]) == pytest.approx(frac, rel=1e-6)
+    lat = env.a_y_max[6]
+    assert float(references.envelope_scale(env, v, 0.0, -0.8 * lat)[0]) == (
+        pytest.approx(0.8, rel=1e-6)
+    )
+
+
+def _steady_lap(n=40, dt=0.05):
+    t = np.arange(n) * dt
+    v = 30.0 + 2.0 * t  # 2 m/s^2 on a straight, the wheels rolling with the body
+    return {
+        "time": t,
+        "vx": v,
+        "vy": np.zeros(n),
+        "ax": np.full(n, 2.0),
+        "ay": np.zeros(n),
+        "yaw_rate": np.zeros(n),
+        "wheel_speed": np.repeat(v[:, None], 4, axis=1),
+    }
+
+
+def test_quasi_steady_keeps_steady_samples_and_drops_transients():
+    lap = _steady_lap()
+    assert references.quasi_steady(lap)[1:-1].all()
+    # One step whose a_x zig-zags (+1 m/s^2 then back): a central difference sees
+    # no change there; its neighbours' one-sided rates do (20 m/s^3).
+    zig = dict(lap, ax=lap["ax"] + np.where(np.arange(40) == 20, 1.0, 0.0))
+    keep = references.quasi_steady(zig)
+    assert not keep[19:22].any() and keep[5:18].all()
+    # A wheel spinning down (its rim 3 m/s^2 slower than the body) is a transient.
+    spin = dict(lap, wheel_speed=lap["wheel_speed"].copy())
+    spin["wheel_speed"][10:, 0] -= 0.15 * np.arange(30)
+    assert not references.quasi_steady(spin)[11:-1].any()
+
+
+def test_committed_laps_lie_inside_their_cars_envelopes():
+    """The envelope's second validation on every lap in the repository."""
+    import pathlib
+
+    from a4wd_jax import analysis
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    laps = sorted(root.glob("experiments/results/**/*.npz"))
+    laps = [p for p in laps if "telemetry" not in p.name]
+    assert laps
+    for path in laps:
+        tel, car = analysis.load_telemetry(path)
+        check = references.lap_outside_envelope(references.envelope(car), tel)
+        assert check["outside"] == 0, (path, check)
