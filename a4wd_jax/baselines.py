@@ -167,7 +167,7 @@ def scaled_envelope(env, lateral: float, drive: float, brake: float):
 
 # The share of each car's envelope the speed profile asks for: the controller
 # reacts to errors, so it plans inside the limits it tracks.
-PLAN_MARGIN = {"lateral": 0.92, "drive": 0.95, "brake": 0.85}
+PLAN_MARGIN = {"lateral": 0.95, "drive": 1.0, "brake": 0.9}
 
 
 def make_plan(car: str, track, margin: dict | None = None, spacing: float = 1.0):

@@ -1003,7 +1003,8 @@ def lap_outside_envelope(
     scale = envelope_scale(env, speed[keep], a_t[keep], a_n[keep])
     finite = np.isfinite(scale) & keep[keep]
     if not finite.any():
-        return {"checked": 0, "outside": 0, "max_scale": nan, "speed": nan}
+        none = float("nan")
+        return {"checked": 0, "outside": 0, "max_scale": none, "speed": none}
     worst = int(np.argmax(np.where(finite, scale, -np.inf)))
     return {
         "checked": int(finite.sum()),
@@ -1011,6 +1012,3 @@ def lap_outside_envelope(
         "max_scale": float(scale[worst]),
         "speed": float(speed[keep][worst]),
     }
-
-
-nan = float("nan")
