@@ -10,7 +10,16 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "a4wd_jax"
-LOW_LAYERS = ["pytree", "tire", "powertrain", "dynamics", "cars", "track", "lidar"]
+LOW_LAYERS = [
+    "pytree",
+    "tire",
+    "powertrain",
+    "dynamics",
+    "cars",
+    "track",
+    "lidar",
+    "raceline",
+]
 FORBIDDEN = {"flax", "optax", "brax", "gymnasium", "matplotlib"}
 HIGHER = {
     "env",
@@ -27,6 +36,7 @@ HIGHER = {
     "analysis",
     "plots",
     "baselines",
+    "references",
 }
 
 
