@@ -253,9 +253,7 @@ def _lap_id(path) -> str:
 @pytest.mark.parametrize(
     "path",
     [
-        pytest.param(p, marks=_BETWEEN_GRID_SPEEDS)
-        if "passive" in p.parent.parent.name
-        else p
+        pytest.param(p, marks=_BETWEEN_GRID_SPEEDS) if "passive" in _lap_id(p) else p
         for p in _committed_laps()
     ],
     ids=_lap_id,
