@@ -127,6 +127,7 @@ class ClassicalGains:
     # Yaw-rate reference r_ref = v delta / (L + K v^2) and its loop (active car).
     understeer: float = 0.0  # [s^2/m] K: 0 asks for a neutral-steering car
     k_r: float = 6.0  # [1/s] yaw acceleration per rad/s of yaw-rate error
+    yaw_cap: float = 1.6  # [g] r_ref is capped at this lateral acceleration / v
     # Friction use and slip limits (ABS and traction control).
     grip_margin: float = 0.95  # [-] share of a wheel's grip the allocator plans on
     k_slip: float = 4.0  # [-] torque cut per unit of relative slip beyond the limit
@@ -350,8 +351,7 @@ def classical_action(
     fz = jnp.maximum(telemetry["fz"], 0.0)
     grip = wheel_grip(telemetry, params, g)
     if car == "active":
-        a_y_limit = 1.6 * G  # the cap keeps r_ref below what the tyres can hold
-        r_ref = yaw_rate_reference(delta, v, params, g, a_y_limit)
+        r_ref = yaw_rate_reference(delta, v, params, g, g.yaw_cap * G)
         yaw_moment = params.yaw_inertia * g.k_r * (r_ref - telemetry["yaw_rate"])
     else:
         yaw_moment = jnp.zeros(())

@@ -31,9 +31,11 @@ passive car's gear enumerated:
 The problems are solved by SQP (``scipy.optimize.minimize``, SLSQP) on values and
 Jacobians from ``jax.jacfwd`` of the model's own functions, in float64, with several
 starts (the neighbouring solution on the grid and two fresh ones). The lateral limit
-``a_y,max(v)`` is the largest ``a_n`` held at ``a_t >= 0`` (steady cornering at
-constant speed); the diagram at each speed spans ``0 <= a_y <= a_y,max(v)`` (the car
-is symmetric: ``a_x`` limits at ``-a_y`` are those at ``a_y``).
+``a_y,max(v)`` is the largest ``a_n`` held at any ``a_t`` (in effect: coasting,
+where drag slows the car and the tyres' grip is all lateral; at 55 m/s about 3 %
+more than at ``a_t >= 0``, which the first version used); the diagram at each
+speed spans ``0 <= a_y <= a_y,max(v)`` (the car is symmetric: ``a_x`` limits at
+``-a_y`` are those at ``a_y``).
 
 **QSS lap.** The forward-backward speed profile along a path of given curvature:
 the lateral speed limit ``v^2 |kappa| = a_y,max(v)``, then a forward pass with the
@@ -59,11 +61,12 @@ from scipy.optimize import minimize
 from a4wd_jax import cars, dynamics, tire
 from a4wd_jax import powertrain as pt
 
-ENVELOPE_VERSION = 4  # bump when the trim problem changes: part of the cache key
+ENVELOPE_VERSION = 5  # bump when the trim problem changes: part of the cache key
 SPEEDS = tuple(float(v) for v in [1.0, *range(5, 90, 5)])  # [m/s] 1 stands for 0
 N_LATERAL = 8  # lateral-acceleration fractions per speed (full grid)
 _BOUND_BETA = 0.35  # [rad] body-slip search range
 _MAX_KAPPA = 0.6
+_LATERAL_FLOOR = -30.0  # [m/s^2] a_t bound of the lateral-limit trim (free in effect)
 # Largest constraint violation of an accepted trim, in the scaled residuals: m/s^2,
 # kN m of wheel torque, 0.1 of slip.
 TOLERANCE = 1e-5
@@ -302,10 +305,10 @@ class _Trim:
                 ineq_rows.append(19 + j)
                 bounds[8 + j] = (0.0, 0.0)
         if mode == "lat":
-            ineq_rows = [0, *ineq_rows]  # a_t >= 0: held at constant speed
+            ineq_rows = [0, *ineq_rows]  # a_t >= target
         shift = np.zeros(len(ineq_rows))
         if mode == "lat":
-            shift[0] = target  # a_t >= target (0, or the straight-line limit)
+            shift[0] = target  # _LATERAL_FLOOR: a_t free in effect
         cons = [
             {
                 "type": "eq",
@@ -458,23 +461,31 @@ class Envelope:
         return np.interp(v, self.v, self.a_y_max)
 
     def _lookup(self, table, v, a_y):
+        """Linear in v between grid speeds; across the lateral columns linear in
+        ``w = sqrt(1 - f^2)`` (``f = a_y / a_y,max``), the coordinate in which a
+        friction ellipse ``a_x = A sqrt(1 - f^2)`` is a straight line: linear in
+        ``f`` the chord between columns cut the limits near ``a_y,max`` by up to
+        10 % (measured against direct trims; in ``w`` the tables agree with them
+        within 2 % there, mostly below)."""
         v = np.clip(np.asarray(v, float), self.v[0], self.v[-1])
         f = np.clip(np.abs(a_y) / self.lateral_limit(v), 0.0, 1.0)
+        w = np.sqrt(1.0 - f * f)
+        w_cols = np.sqrt(1.0 - np.clip(self.fraction, 0.0, 1.0) ** 2)[::-1]
         i = np.clip(np.searchsorted(self.v, v, side="right") - 1, 0, len(self.v) - 2)
-        w = (v - self.v[i]) / (self.v[i + 1] - self.v[i])
+        t = (v - self.v[i]) / (self.v[i + 1] - self.v[i])
         lo = np.array(
             [
-                np.interp(fi, self.fraction, table[k])
-                for fi, k in zip(np.atleast_1d(f), np.atleast_1d(i), strict=True)
+                np.interp(wi, w_cols, table[k][::-1])
+                for wi, k in zip(np.atleast_1d(w), np.atleast_1d(i), strict=True)
             ]
         )
         hi = np.array(
             [
-                np.interp(fi, self.fraction, table[k + 1])
-                for fi, k in zip(np.atleast_1d(f), np.atleast_1d(i), strict=True)
+                np.interp(wi, w_cols, table[k + 1][::-1])
+                for wi, k in zip(np.atleast_1d(w), np.atleast_1d(i), strict=True)
             ]
         )
-        out = (1.0 - np.atleast_1d(w)) * lo + np.atleast_1d(w) * hi
+        out = (1.0 - np.atleast_1d(t)) * lo + np.atleast_1d(t) * hi
         return out.reshape(np.shape(v)) if np.ndim(v) else float(out[0])
 
     def drive_limit(self, v, a_y):
@@ -516,7 +527,10 @@ def compute_envelope(
         )
         if straight is None:
             raise RuntimeError(f"{name}: no straight-line trim at {v} m/s")
-        floor = min(0.0, straight[2][0])  # above the top speed: its straight a_x
+        # The lateral limit with a_t free: coasting, drag and rolling resistance slow
+        # the car for nothing and leave the tyres' grip to cornering (at 55 m/s 3 %
+        # more a_n than at a_t >= 0, at a_t = -2.7 m/s^2 for the active car).
+        floor = _LATERAL_FLOOR
         guess = 9.81 * 1.5
         guesses = [
             guess,
@@ -608,6 +622,40 @@ def top_speed(
     return 0.5 * (lo + hi)
 
 
+# Passive car: extra grid speeds in each gear, as fractions of the speed where the
+# engine reaches its limiter in that gear (wheels rolling): the engine map's kinks at
+# 7000 and 8000 rpm of the 8500 rpm limiter (the torque's slope triples at 8000) as
+# the wheels' slip (about 5 % at full throttle in the low gears) moves them, 8000 rpm
+# rolling, and both sides of the jump at the limiter (the gearbox shifts up there,
+# 2-4 % of speed below the rolling figure as the slip moves it; densely).
+_PASSIVE_KNOTS = (0.82, 0.90, 8.0 / 8.5, 0.96, 0.97, 0.975, 0.98, 0.985, 1.01)
+
+
+def speed_grid(name: str, params=None) -> tuple[float, ...]:
+    """The envelope's speeds for car ``name``: :data:`SPEEDS`, plus for the passive
+    car the kinks and jumps of its full-throttle limit (:data:`_PASSIVE_KNOTS` in
+    every gear below the top grid speed).
+
+    The table is linear in speed between grid speeds; with :data:`SPEEDS` alone the
+    passive car's laps accelerated up to 7.9 % beyond it between 20 and 34 m/s
+    (gear changes), the electric cars' laps stay within 1.7 %.
+    """
+    if name != "passive":
+        return SPEEDS
+    params = cars.make(name) if params is None else params
+    train = params.powertrain
+    ratios = np.asarray(train.gearbox.ratios) * float(train.gearbox.final_drive)
+    r = float(np.mean(params.wheel_radius))
+    v_lim = float(train.engine.omega_limiter) / ratios * r
+    extra = [f * v for v in v_lim for f in _PASSIVE_KNOTS if f * v < SPEEDS[-1]]
+    grid = sorted(SPEEDS)
+    for v in sorted(extra):
+        if min(abs(v - g) for g in grid) > 0.1:
+            grid.append(round(float(v), 2))
+            grid.sort()
+    return tuple(float(v) for v in grid)
+
+
 def params_key(name: str, params=None, **grid) -> str:
     """Hash of the car's parameters, the grid and :data:`ENVELOPE_VERSION`."""
     params = cars.make(name) if params is None else params
@@ -655,7 +703,7 @@ def save_envelope(env: Envelope, path) -> None:
 
 def envelope(
     name: str,
-    speeds=SPEEDS,
+    speeds=None,
     n_lateral: int = N_LATERAL,
     params=None,
     disk: bool = True,
@@ -666,8 +714,9 @@ def envelope(
     grid of the three cars, written by ``experiments/envelope_figure.py``), then in
     :func:`cache_dir`, else trimmed and written there. The key covers every parameter
     leaf, the grid and :data:`ENVELOPE_VERSION`, so a changed car or grid recomputes
-    instead of reading a stale file.
+    instead of reading a stale file. ``speeds`` defaults to :func:`speed_grid`.
     """
+    speeds = speed_grid(name, params) if speeds is None else tuple(speeds)
     key = params_key(name, params, speeds=tuple(speeds), n_lateral=n_lateral)
     if key in _MEMORY:
         return _MEMORY[key]

@@ -34,7 +34,7 @@ def main():
         print(f"{name}: envelope in {time.time() - t0:.0f} s")
         # Ship the table with the package, so that a fresh clone need not trim it.
         key = references.params_key(
-            name, speeds=references.SPEEDS, n_lateral=references.N_LATERAL
+            name, speeds=references.speed_grid(name), n_lateral=references.N_LATERAL
         )
         shipped = references.SHIPPED_DIR / references.envelope_file(name, key)
         for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):

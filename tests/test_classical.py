@@ -114,24 +114,7 @@ def test_the_classical_controller_laps_within_8_percent_of_the_qss_lap(car):
     assert np.all(np.isfinite(tel["speed"]))
 
 
-# The passive car's envelope is linear in speed between grid speeds 5 m/s apart,
-# and its full-throttle limit is not: gear changes and the engine map bend it
-# (a jump at each gear's limiter, e.g. 34.8 m/s in 2nd). Its laps accelerate up to
-# 7.9 % beyond the interpolated limit near 32.5 m/s, where the model (simulated at
-# full throttle) gives 8.55 m/s^2 against the table's 8.04; at the grid speeds the
-# two agree within 0.3 %. A known defect (README "References").
-_BETWEEN_GRID_SPEEDS = pytest.mark.xfail(
-    strict=True, reason="passive envelope interpolated across gear changes"
-)
-
-
-@pytest.mark.parametrize(
-    "car",
-    [
-        pytest.param(c, marks=_BETWEEN_GRID_SPEEDS) if c == "passive" else c
-        for c in cars.KINDS
-    ],
-)
+@pytest.mark.parametrize("car", cars.KINDS)
 def test_the_controllers_lap_lies_inside_the_envelope(car):
     """The envelope's second validation on the controller's lap: no quasi-steady
     sample more than 3 % outside it (and the lap has plenty of such samples)."""
@@ -205,10 +188,11 @@ def test_envelope_scale_is_one_on_the_boundary_and_linear_inside():
     for frac in (1.0, 0.5, 1.2):
         scale = references.envelope_scale(env, v, frac * top, 0.0)
         assert float(scale[0]) == pytest.approx(frac, rel=1e-6)
-    lat = env.a_y_max[6]
-    assert float(references.envelope_scale(env, v, 0.0, -0.8 * lat)[0]) == (
-        pytest.approx(0.8, rel=1e-6)
-    )
+    # The lateral limit is a table point too: (coasting a_t, a_y,max), either side.
+    corner = np.array([env.a_x_max[6, -1], -env.a_y_max[6]])
+    for frac in (0.8, 1.1):
+        scale = references.envelope_scale(env, v, *(frac * corner))
+        assert float(scale[0]) == pytest.approx(frac, rel=1e-6)
 
 
 def _steady_lap(n=40, dt=0.05):
@@ -250,14 +234,7 @@ def _lap_id(path) -> str:
     return str(path.relative_to(_RESULTS).parent)
 
 
-@pytest.mark.parametrize(
-    "path",
-    [
-        pytest.param(p, marks=_BETWEEN_GRID_SPEEDS) if "passive" in _lap_id(p) else p
-        for p in _committed_laps()
-    ],
-    ids=_lap_id,
-)
+@pytest.mark.parametrize("path", _committed_laps(), ids=_lap_id)
 def test_committed_laps_lie_inside_their_cars_envelopes(path):
     """The envelope's second validation on every lap in the repository."""
     from a4wd_jax import analysis

@@ -45,10 +45,24 @@ def test_lateral_limit_agrees_with_ramp_steer(active, passive):
         a_y = env.lateral_limit(30.0)
         print(env.car, a_y)
         assert 20.0 < a_y < 22.0
-        # a_x_max is 0 at the steady lateral limit; braking is harder than driving
         i = int(np.argmin(np.abs(env.v - 30.0)))
-        assert abs(env.a_x_max[i, -1]) < 0.05
+        # At the lateral limit a single a_t remains (driving = braking limit), a
+        # coasting one: drag alone takes 0.44 m/s^2 at 30 m/s (the tyres' lateral
+        # forces at the body slip, the steered wheels and the passive car's engine
+        # braking more), and it is far from the straight-line braking limit.
+        assert env.a_x_max[i, -1] == pytest.approx(env.a_x_min[i, -1], abs=0.1)
+        assert 0.5 * env.a_x_min[i, 0] < env.a_x_max[i, -1] < -0.44
         assert np.all(env.a_x_min[i] < env.a_x_max[i] + 1e-9)
+
+
+def test_lateral_limit_is_at_least_the_constant_speed_one():
+    """a_t free can only add lateral grip to the constant-speed limit (a_t >= 0)."""
+    trim = references._trim_for("active")
+    v = 55.0
+    starts = [trim.start(v, g, "lat") for g in (14.7, 7.4)]
+    free = references._best(trim, v, "lat", references._LATERAL_FLOOR, starts)
+    steady = references._best(trim, v, "lat", 0.0, starts)
+    assert free[1][7] > steady[1][7] and free[2][0] < 0.0 <= steady[2][0] + 1e-6
 
 
 @pytest.mark.parametrize("name, km_h", [("active", 307.8), ("passive", 302.3)])
@@ -62,11 +76,16 @@ def test_top_speed_where_drive_equals_drag(name, km_h):
 def test_qss_on_a_circle_is_the_analytic_lap(active):
     env = active[0]
     R = 60.0
-    # the fixed point v^2 / R = a_y,max(v), by bisection
+    # Constant speed on a circle: the largest v whose a_y = v^2 / R still allows
+    # a_t >= 0 (the driving limit's zero crossing; at a_y,max only coasting
+    # remains), by bisection on the envelope's own table
     lo, hi = 1.0, 60.0
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if mid * mid / R < env.lateral_limit(mid) else (lo, mid)
+        ok = mid * mid / R < env.lateral_limit(mid) and (
+            env.drive_limit(mid, mid * mid / R) >= 0.0
+        )
+        lo, hi = (mid, hi) if ok else (lo, mid)
     v = 0.5 * (lo + hi)
     s = np.arange(0.0, 2 * np.pi * R, 1.0)
     lap = references.qss_profile(env, s, np.full_like(s, 1.0 / R), v_start=None)
