@@ -124,7 +124,43 @@ def test_qss_straight_acceleration_matches_simulation(active):
     t_qss = float(np.interp(28.0, lap["v"][i - 1 : i + 1], lap["t"][i - 1 : i + 1]))
     t_sim = _traction_control_run(10.0, 28.0)
     print(f"10 -> 28 m/s: QSS {t_qss:.3f} s, simulated {t_sim:.3f} s")
-    assert t_qss == pytest.approx(t_sim, rel=0.03)
+    assert t_qss == pytest.approx(t_sim, rel=0.02)
+
+
+def _abs_braking_run(v0, v1):
+    """Active car, every wheel braked with its slip held near the tyre's peak."""
+    params = cars.make("active")
+    s_peak = references.peak_slip(params)
+    n = 2000
+
+    def body(state, _):
+        omega_r = state.wheel_omega * params.wheel_radius
+        kappa = (omega_r - state.vx) / jnp.sqrt(state.vx**2 + params.slip_speed**2)
+        brake = jnp.clip(1.0 - 40.0 * (-kappa - 0.9 * s_peak), 0.0, 1.0)
+        state, info = dynamics.step(
+            params, state, jnp.concatenate([jnp.zeros(1), -brake])
+        )
+        return state, info["vx"]
+
+    state = dynamics.init_state(params, speed=v0)
+    _, vx = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(state)
+    vx = np.asarray(vx)
+    t = np.arange(1, n + 1) * dynamics.DT
+    return float(np.interp(-v1, -vx, t))  # vx falls: interpolate on -vx
+
+
+def test_qss_straight_braking_matches_simulation():
+    """The QSS backward pass on a straight against an ABS stop, 28 -> 10 m/s."""
+    env = references.envelope("active")  # the shipped full grid
+    s = np.arange(0.0, 600.0, 0.5)
+    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=28.0, v_end=10.0)
+    v, t = lap["v"], lap["t"]
+    top = int(np.argmax(v))  # accelerates from 28, then brakes to 10 at the end
+    fall_v, fall_t = v[top:][::-1], t[top:][::-1]  # increasing v for np.interp
+    t_qss = float(t[-1] - np.interp(28.0, fall_v, fall_t))
+    t_sim = _abs_braking_run(28.0, 10.0)
+    print(f"28 -> 10 m/s: QSS {t_qss:.3f} s, simulated {t_sim:.3f} s")
+    assert t_qss == pytest.approx(t_sim, rel=0.02)
 
 
 def test_standing_start_and_cache_key(tmp_path, monkeypatch, active):
