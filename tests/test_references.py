@@ -93,8 +93,10 @@ def test_qss_on_a_circle_is_the_analytic_lap(active):
     assert lap["lap_time"] == pytest.approx(2 * np.pi * R / v, rel=2e-3)
 
 
-def _traction_control_run(v0, v1):
-    """Active car, full throttle with the slip held near the tyre's peak."""
+def _slip_held_run(v0, v1, sign):
+    """Time [s] from v0 to v1 of the active car driving (sign +1: traction control)
+    or braking (sign -1: ABS) on all four wheels with the slip held near the
+    tyre's peak (0.9 of it)."""
     params = cars.make("active")
     s_peak = references.peak_slip(params)
     n = 2000
@@ -102,16 +104,16 @@ def _traction_control_run(v0, v1):
     def body(state, _):
         omega_r = state.wheel_omega * params.wheel_radius
         kappa = (omega_r - state.vx) / jnp.sqrt(state.vx**2 + params.slip_speed**2)
-        torque = jnp.clip(1.0 - 40.0 * (kappa - 0.9 * s_peak), 0.0, 1.0)
+        use = jnp.clip(1.0 - 40.0 * (sign * kappa - 0.9 * s_peak), 0.0, 1.0)
         state, info = dynamics.step(
-            params, state, jnp.concatenate([jnp.zeros(1), torque])
+            params, state, jnp.concatenate([jnp.zeros(1), sign * use])
         )
         return state, info["vx"]
 
     state = dynamics.init_state(params, speed=v0)
     _, vx = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(state)
-    vx = np.asarray(vx)
-    return float(np.interp(v1, vx, np.arange(1, n + 1) * dynamics.DT))
+    vx = sign * np.asarray(vx)  # increasing either way, for np.interp
+    return float(np.interp(sign * v1, vx, np.arange(1, n + 1) * dynamics.DT))
 
 
 def test_qss_straight_acceleration_matches_simulation(active):
@@ -122,31 +124,9 @@ def test_qss_straight_acceleration_matches_simulation(active):
     lap = references.qss_profile(env, s, np.zeros_like(s), v_start=10.0)
     i = int(np.argmax(lap["v"] >= 28.0))  # the profile stops at the grid's top
     t_qss = float(np.interp(28.0, lap["v"][i - 1 : i + 1], lap["t"][i - 1 : i + 1]))
-    t_sim = _traction_control_run(10.0, 28.0)
+    t_sim = _slip_held_run(10.0, 28.0, 1.0)
     print(f"10 -> 28 m/s: QSS {t_qss:.3f} s, simulated {t_sim:.3f} s")
     assert t_qss == pytest.approx(t_sim, rel=0.02)
-
-
-def _abs_braking_run(v0, v1):
-    """Active car, every wheel braked with its slip held near the tyre's peak."""
-    params = cars.make("active")
-    s_peak = references.peak_slip(params)
-    n = 2000
-
-    def body(state, _):
-        omega_r = state.wheel_omega * params.wheel_radius
-        kappa = (omega_r - state.vx) / jnp.sqrt(state.vx**2 + params.slip_speed**2)
-        brake = jnp.clip(1.0 - 40.0 * (-kappa - 0.9 * s_peak), 0.0, 1.0)
-        state, info = dynamics.step(
-            params, state, jnp.concatenate([jnp.zeros(1), -brake])
-        )
-        return state, info["vx"]
-
-    state = dynamics.init_state(params, speed=v0)
-    _, vx = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(state)
-    vx = np.asarray(vx)
-    t = np.arange(1, n + 1) * dynamics.DT
-    return float(np.interp(-v1, -vx, t))  # vx falls: interpolate on -vx
 
 
 def test_qss_straight_braking_matches_simulation():
@@ -158,7 +138,7 @@ def test_qss_straight_braking_matches_simulation():
     top = int(np.argmax(v))  # accelerates from 28, then brakes to 10 at the end
     fall_v, fall_t = v[top:][::-1], t[top:][::-1]  # increasing v for np.interp
     t_qss = float(t[-1] - np.interp(28.0, fall_v, fall_t))
-    t_sim = _abs_braking_run(28.0, 10.0)
+    t_sim = _slip_held_run(28.0, 10.0, -1.0)
     print(f"28 -> 10 m/s: QSS {t_qss:.3f} s, simulated {t_sim:.3f} s")
     assert t_qss == pytest.approx(t_sim, rel=0.02)
 
