@@ -41,11 +41,25 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
    in the tests' grids) are tested exactly, segment by segment. A crossing in any other
    chunk lies beyond where the ray entered that chunk's box, so the answer is exact
    whenever the nearest exact crossing comes before the next box entry;
-   `scan_checked` reports that condition per ray, and the tests assert it.
+   `scan_checked` reports that condition per ray.
+4. `scan`, under `jax.vmap` (`scan_batch`), first runs a cheaper pass: only the
+   ``near`` chunks to either side of the car's (2: the 160 m of each edge from 64 to
+   95 m behind the car to 64 to 95 m ahead, against the window's 897 m), and only
+   the one box each ray enters first is tested exactly. Its answer is certified when
+   the crossing comes no later than the ray's next box entry among those chunks and
+   no farther than the car's distance to the boxes of the rest of the window (a crossing there is at least that far). On
+   brondehach's random starts 94 % of the rays are certified so; the others are
+   gathered into a static batch (``jnp.nonzero(size=...)``) and redone by the box
+   method of 3., and the rare ray that is still uncertified there by a brute force
+   over every segment of the window (a while loop takes more batches when there are
+   more rays than a batch holds). So every ray reads the first crossing with the
+   segments within ``window``, whichever pass answers it, at about a third of the
+   box method's cost for a batch.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -58,6 +72,7 @@ N_RAYS = 17
 RAY_ANGLES = np.linspace(-math.pi / 2.0, math.pi / 2.0, N_RAYS)  # [rad] from yaw
 MAX_RANGE = 300.0  # [m] cap of every ray
 WINDOW = 448  # [-] half width in samples of the edges a ray can meet (module doc, 2.)
+NEAR = 2  # [-] chunks to either side of the car's in the fast pass (module doc, 4.)
 _BOX_MARGIN = 1e-3  # [m] box inflation against float32 rounding
 _FAR = 1e30  # [m] stands for 'no entry' (finite, so that index bits survive)
 
@@ -122,6 +137,190 @@ def _ray_segments(px, py, rx, ry, ax, ay, bx, by):
     return jnp.where(hit, num_t / jnp.where(hit, den_a, 1.0), jnp.inf)
 
 
+def _window_chunks(i0, window: int, chunk: int, n_chunks: int):
+    """Chunk ids [W] that hold the segments within ``window`` of sample ``i0``."""
+    half = int(math.ceil(window / chunk))
+    if 2 * half + 1 >= n_chunks:
+        return jnp.arange(n_chunks, dtype=jnp.int32)
+    c0 = i0 // chunk
+    return (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks
+
+
+def _split_window(i0, window: int, chunk: int, near: int, n_chunks: int):
+    """The fast pass's chunks: the ``near`` ones to either side of the car's, and the
+    rest of the window's (``far``, possibly empty), as ids [Wn] and [Wf]."""
+    half = int(math.ceil(window / chunk))
+    c0 = i0 // chunk
+    if 2 * near + 1 >= n_chunks or near >= half:
+        return _window_chunks(i0, window, chunk, n_chunks), None
+    near_off = np.arange(-near, near + 1)
+    if 2 * half + 1 >= n_chunks:
+        far_off = np.arange(near + 1, n_chunks - near)
+    else:
+        far_off = np.concatenate(
+            [np.arange(-half, -near), np.arange(near + 1, half + 1)]
+        )
+    ids = (c0 + jnp.asarray(near_off, jnp.int32)) % n_chunks
+    return ids, (c0 + jnp.asarray(far_off, jnp.int32)) % n_chunks
+
+
+def _sample_index(track: Track, s_hint):
+    """The car's sample i0, the one whose segment holds ``s_hint`` (int32)."""
+    i0 = jnp.floor(jnp.mod(s_hint, track.length) / track.spacing).astype(jnp.int32)
+    return i0 % track.n
+
+
+def _in_window(j, i0, n: int, window: int):
+    """Whether edge segment ``j`` is within ``window`` samples of ``i0`` (periodic)."""
+    lag = (j - i0) % n
+    return (lag <= window) | (lag >= n - window)
+
+
+def _box_entries(box, x, y, rx, ry):
+    """Distance along each ray [R, 1] to where it enters each box [B, 8] (inf: never
+    within range): the slab test in the boxes' frames. Returns [R, B]."""
+    ax, ay, ex, ey = box[:, 0], box[:, 1], box[:, 2], box[:, 3]
+    qx, qy = x - ax, y - ay
+    pu = qx * ex + qy * ey  # [B] the car in each box's frame
+    pv = qy * ex - qx * ey
+    ru = rx * ex + ry * ey  # [R, B]
+    rv = ry * ex - rx * ey
+
+    def slab(p, r, lo, hi):
+        inv = 1.0 / jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)
+        t0, t1 = (lo - p) * inv, (hi - p) * inv
+        return jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+
+    u0, u1 = slab(pu, ru, box[:, 4], box[:, 5])
+    v0, v1 = slab(pv, rv, box[:, 6], box[:, 7])
+    t_in = jnp.maximum(jnp.maximum(u0, v0), 0.0)
+    t_out = jnp.minimum(jnp.minimum(u1, v1), MAX_RANGE)
+    return jnp.where(t_in <= t_out, t_in, jnp.inf)
+
+
+def _box_distance(box, x, y):
+    """Euclidean distance from the point to the nearest of the boxes [B, 8] [m]."""
+    qx, qy = x - box[:, 0], y - box[:, 1]
+    pu = qx * box[:, 2] + qy * box[:, 3]
+    pv = qy * box[:, 2] - qx * box[:, 3]
+    du = jnp.maximum(jnp.maximum(box[:, 4] - pu, pu - box[:, 5]), 0.0)
+    dv = jnp.maximum(jnp.maximum(box[:, 6] - pv, pv - box[:, 7]), 0.0)
+    return jnp.sqrt((du * du + dv * dv).min())
+
+
+def _tag(key):
+    """Keys [R, B] with their box's index in the 7 low mantissa bits, so that a float
+    minimum also says which box (XLA's CPU backend reduces floats much faster than it
+    runs argmin, top_k or integer reductions). The truncation lowers a key by less
+    than 2e-5 of its value, which keeps the exactness checks conservative; +1 keeps
+    the keys normal floats (the CPU flushes denormals to zero). Decode with `_untag`."""
+    n_box = key.shape[-1]
+    if n_box > 128:
+        raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
+    lane = jnp.arange(n_box, dtype=jnp.int32)
+    bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
+    return jax.lax.bitcast_convert_type((bits & ~127) | lane, jnp.float32)
+
+
+def _untag(tagged):
+    """(box index, key - 1 rounded down) of tagged keys (see `_tag`)."""
+    return jax.lax.bitcast_convert_type(tagged, jnp.int32) & 127, tagged - 1.0
+
+
+def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk):
+    """Nearest crossing of each ray with the segments of its chunks (inf: none).
+
+    rx, ry: [R, 1]; edge, cid: [R, K] the (edge, chunk) pairs to test per ray.
+    """
+    sx, sy = vx[edge, cid], vy[edge, cid]  # [R, K, chunk + 1]
+    t = _ray_segments(
+        x,
+        y,
+        rx[:, :, None],
+        ry[:, :, None],
+        sx[..., :-1],
+        sy[..., :-1],
+        sx[..., 1:],
+        sy[..., 1:],
+    )
+    # Only the segments within the window (the chunks at its ends hold some beyond).
+    j = cid[..., None] * chunk + jnp.arange(chunk, dtype=jnp.int32)  # [R, K, chunk]
+    t = jnp.where(_in_window(j, i0, track.n, window), t, jnp.inf)
+    return t.min(axis=(1, 2))
+
+
+def _box_rays(track, x, y, ang, s_hint, window, chunk, candidates):
+    """The box method (module doc, 3.) for rays [R] at angles ``ang`` from one point:
+    (distance capped at 300, whether certified exact), each [R]."""
+    vx, vy, box = _edge_chunks(track, chunk)
+    i0 = _sample_index(track, s_hint)
+    ids = _window_chunks(i0, window, chunk, vx.shape[1])
+    x = jnp.asarray(x, jnp.float32)
+    y = jnp.asarray(y, jnp.float32)
+    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
+    rest = _tag(_box_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry))  # [R, 2W]
+    # The candidates with the nearest box entries, by repeated minimum.
+    picks = []
+    for _ in range(min(candidates, rest.shape[1])):
+        low = rest.min(axis=1, keepdims=True)
+        picks.append(_untag(low[:, 0])[0])
+        rest = jnp.where(rest == low, _FAR, rest)
+    best = jnp.stack(picks, axis=1)  # [R, K]
+    next_entry = _untag(rest.min(axis=1))[1]
+    w = ids.shape[0]
+    edge, cid = best // w, ids[best % w]
+    t = _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk)
+    dist = jnp.minimum(t, MAX_RANGE)
+    return dist, (dist <= next_entry) | (next_entry >= MAX_RANGE)
+
+
+def _fast_rays(track, x, y, ang, s_hint, window, chunk, near):
+    """The fast pass (module doc, 4.) for rays [R] from one point: (distance capped
+    at 300, whether certified equal to the box method's window answer), each [R]."""
+    vx, vy, box = _edge_chunks(track, chunk)
+    i0 = _sample_index(track, s_hint)
+    ids, far = _split_window(i0, window, chunk, near, vx.shape[1])
+    x = jnp.asarray(x, jnp.float32)
+    y = jnp.asarray(y, jnp.float32)
+    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
+    tagged = _tag(_box_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry))  # [R, 2Wn]
+    # The nearest entry and the second nearest, in one pass over the boxes.
+    first = tagged[:, 0]
+    second = jnp.full(first.shape, _FAR, jnp.float32)
+    for b in range(1, tagged.shape[1]):
+        key = tagged[:, b]
+        first, key = jnp.minimum(first, key), jnp.maximum(first, key)
+        second = jnp.minimum(second, key)
+    best = _untag(first)[0][:, None]  # [R, 1]
+    w = ids.shape[0]
+    edge, cid = best // w, ids[best % w]
+    t = _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk)
+    dist = jnp.minimum(t, MAX_RANGE)
+    bound = _untag(second)[1]
+    if far is not None:  # nothing in the rest of the window is nearer than its boxes
+        bound = jnp.minimum(bound, _box_distance(box[:, far].reshape(-1, 8), x, y))
+    return dist, (dist <= bound) | (bound >= MAX_RANGE)
+
+
+def _brute_rays(track, x, y, ang, s_hint, window):
+    """Nearest crossing with every edge segment within ``window`` of the car's sample
+    (the scan's definition, no shortcut), capped at 300: [R]."""
+    n = track.n
+    xl, yl, xr, yr = edges(track)
+    if 2 * window + 1 >= n:
+        j = jnp.arange(n, dtype=jnp.int32)
+    else:
+        j = (_sample_index(track, s_hint) + jnp.arange(-window, window + 1)) % n
+    k = (j + 1) % n
+    ax, ay = jnp.concatenate([xl[j], xr[j]]), jnp.concatenate([yl[j], yr[j]])
+    bx, by = jnp.concatenate([xl[k], xr[k]]), jnp.concatenate([yl[k], yr[k]])
+    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]
+    x = jnp.asarray(x, jnp.float32)
+    y = jnp.asarray(y, jnp.float32)
+    t = _ray_segments(x, y, rx, ry, ax, ay, bx, by)
+    return jnp.minimum(t.min(axis=1), MAX_RANGE)
+
+
 def scan_checked(
     track: Track,
     x,
@@ -132,7 +331,8 @@ def scan_checked(
     chunk: int = 32,
     candidates: int = 4,
 ):
-    """`scan` plus, per ray, whether the answer is certified exact (see module doc).
+    """The box method alone, plus per ray whether its answer is certified exact
+    (module doc, 3.); `scan` uses it where its fast pass is not certified.
 
     Args:
         track: the track.
@@ -147,87 +347,129 @@ def scan_checked(
     Returns:
         (dist, exact): [17] float32 distances [m], capped at 300, and [17] bools.
     """
-    vx, vy, box = _edge_chunks(track, chunk)
-    n_chunks = vx.shape[1]
-    # The chunks that hold the segments within `window` of the car's sample i0, the
-    # same for both edges (all of them on a track shorter than the window).
-    n = track.n
-    i0 = jnp.floor(jnp.mod(s_hint, track.length) / track.spacing).astype(jnp.int32)
-    i0 = i0 % n
-    half = int(math.ceil(window / chunk))
-    if 2 * half + 1 >= n_chunks:
-        ids = jnp.arange(n_chunks, dtype=jnp.int32)
-    else:
-        c0 = i0 // chunk
-        ids = (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks  # [W]
-    wb = box[:, ids]  # [2, W, 8]
-    wb = wb.reshape(-1, 8)  # [2W, 8]
-    x = jnp.asarray(x, jnp.float32)
-    y = jnp.asarray(y, jnp.float32)
     ang = yaw + jnp.asarray(RAY_ANGLES, jnp.float32)
-    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [17, 1]
+    return _box_rays(track, x, y, ang, s_hint, window, chunk, candidates)
 
-    ax, ay, ex, ey = wb[:, 0], wb[:, 1], wb[:, 2], wb[:, 3]
-    qx, qy = x - ax, y - ay
-    pu = qx * ex + qy * ey  # [2W] the car in each box's frame
-    pv = qy * ex - qx * ey
-    ru = rx * ex + ry * ey  # [17, 2W]
-    rv = ry * ex - rx * ey
 
-    def slab(p, r, lo, hi):
-        inv = 1.0 / jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)
-        t0, t1 = (lo - p) * inv, (hi - p) * inv
-        return jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+def _patch(values, todo, fn, inputs, capacity: int):
+    """Recompute ``values`` [R] where ``todo`` [R] with ``fn``, ``capacity`` at a time.
 
-    u0, u1 = slab(pu, ru, wb[:, 4], wb[:, 5])
-    v0, v1 = slab(pv, rv, wb[:, 6], wb[:, 7])
-    t_in = jnp.maximum(jnp.maximum(u0, v0), 0.0)
-    t_out = jnp.minimum(jnp.minimum(u1, v1), MAX_RANGE)
-    key = jnp.where(t_in <= t_out, t_in, jnp.inf)  # [17, 2W]
+    The rays to redo are gathered into a static batch (``jnp.nonzero(size=...)``), so
+    the cost follows how many there are, and a while loop takes further batches while
+    any are left. ``fn`` maps per-ray inputs to (value, certified). Returns the new
+    values and, per ray, whether ``fn`` left it uncertified (False where not redone).
+    """
+    r = values.shape[0]
 
-    # The candidates with the nearest box entries, by repeated minimum over keys that
-    # carry their box's index in the 7 low mantissa bits (XLA's CPU backend reduces
-    # floats much faster than it runs argmin, top_k or integer reductions). The
-    # truncation lowers a key by less than 2e-5 of its value, which keeps the
-    # exactness check below conservative.
-    n_box = key.shape[1]
-    if n_box > 128:
-        raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
-    k = min(candidates, n_box)
-    lane = jnp.arange(n_box, dtype=jnp.int32)
-    # (+1 keeps the keys normal floats: the CPU flushes denormals to zero.)
-    bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
-    rest = jax.lax.bitcast_convert_type((bits & ~127) | lane, jnp.float32)
-    picks = []
-    for _ in range(k):
-        low = rest.min(axis=1, keepdims=True)
-        code = jax.lax.bitcast_convert_type(low[:, 0], jnp.int32)
-        picks.append(code & 127)
-        rest = jnp.where(rest == low, _FAR, rest)
-    best = jnp.stack(picks, axis=1)  # [17, K]
-    next_entry = rest.min(axis=1) - 1.0
-    w = ids.shape[0]
-    edge = best // w
-    cid = ids[best % w]
-    sx, sy = vx[edge, cid], vy[edge, cid]  # [17, K, chunk + 1]
-    t = _ray_segments(
-        x,
-        y,
-        rx[:, :, None],
-        ry[:, :, None],
-        sx[..., :-1],
-        sy[..., :-1],
-        sx[..., 1:],
-        sy[..., 1:],
+    def body(carry):
+        vals, unsure, left = carry
+        idx = jnp.nonzero(left, size=capacity, fill_value=r)[0]
+        v, ok = jax.vmap(fn)(*(a[jnp.minimum(idx, r - 1)] for a in inputs))
+        vals = vals.at[idx].set(v, mode="drop")
+        unsure = unsure.at[idx].set(~ok, mode="drop")
+        return vals, unsure, left.at[idx].set(False, mode="drop")
+
+    carry = (values, jnp.zeros(r, bool), todo)
+    values, unsure, _ = jax.lax.while_loop(lambda c: c[2].any(), body, carry)
+    return values, unsure
+
+
+def scan_batch(
+    track: Track,
+    x,
+    y,
+    yaw,
+    s_hint,
+    window: int = WINDOW,
+    chunk: int = 32,
+    near: int = NEAR,
+    capacity: tuple[int, int] | None = None,
+    candidates: int = 4,
+):
+    """`scan` for a batch of cars, with the pass that answered each ray.
+
+    Args:
+        track: the track.
+        x, y, yaw, s_hint: [N] poses and arc lengths (as `scan`).
+        window, chunk: as `scan`.
+        near: [-] static number of chunks to either side of the car's that the fast
+            pass tests (module doc, 4.).
+        capacity: rays redone per batch by the box method and by the brute force
+            (static; default N * 17 / 16 and N * 17 / 512, at least 64 and 8).
+        candidates: boxes the box method tests exactly per ray (as `scan_checked`).
+
+    Returns:
+        (dist, level): [N, 17] float32 distances [m], capped at 300, and [N, 17]
+        int32: 0 where the fast pass answered, 1 the box method, 2 the brute force.
+    """
+    n_cars = x.shape[0]
+    r = n_cars * N_RAYS
+    if capacity is None:
+        capacity = (max(64, r // 16), max(8, r // 512))
+    cap_box, cap_brute = (min(int(c), r) for c in capacity)
+    ang = yaw[:, None] + jnp.asarray(RAY_ANGLES, jnp.float32)  # [N, 17]
+    dist, ok = jax.vmap(_fast_rays, in_axes=(None, 0, 0, 0, 0, None, None, None))(
+        track, x, y, ang, s_hint, window, chunk, near
     )
-    # Only the segments within the window (the chunks at its ends hold some beyond).
-    j = cid[..., None] * chunk + jnp.arange(chunk, dtype=jnp.int32)  # [17, K, chunk]
-    lag = (j - i0) % n
-    t = jnp.where((lag <= window) | (lag >= n - window), t, jnp.inf)
-    t = t.min(axis=(1, 2))
-    dist = jnp.minimum(t, MAX_RANGE)
-    exact = (dist <= next_entry) | (next_entry >= MAX_RANGE)
-    return dist, exact
+    # Per ray, for the passes that redo rays.
+    per_ray = [jnp.repeat(a, N_RAYS) for a in (x, y, s_hint)]
+    per_ray.insert(2, ang.reshape(-1))
+
+    def box_fn(px, py, a, s):
+        d, k = _box_rays(track, px, py, a[None], s, window, chunk, candidates)
+        return d[0], k[0]
+
+    def brute_fn(px, py, a, s):
+        return _brute_rays(track, px, py, a[None], s, window)[0], jnp.bool_(True)
+
+    flat = dist.reshape(-1)
+    flat, unsure = _patch(flat, ~ok.reshape(-1), box_fn, per_ray, cap_box)
+    flat, _ = _patch(flat, unsure, brute_fn, per_ray, cap_brute)
+    level = jnp.where(ok.reshape(-1), 0, jnp.where(unsure, 2, 1))
+    return flat.reshape(n_cars, N_RAYS), level.reshape(n_cars, N_RAYS).astype(jnp.int32)
+
+
+@functools.cache
+def _scan_op(window: int, chunk: int, near: int):
+    """`scan` for one static configuration: the batched fast path under `jax.vmap`
+    (custom_vmap) and derivatives from the brute force (custom_jvp)."""
+
+    @jax.custom_jvp
+    @jax.custom_batching.custom_vmap
+    def op(track, x, y, yaw, s_hint):
+        one = [jnp.reshape(a, (1,)) for a in (x, y, yaw, s_hint)]
+        return scan_batch(track, *one, window, chunk, near)[0][0]
+
+    @op.def_vmap
+    def op_batched(axis_size, in_batched, track, x, y, yaw, s_hint):
+        if any(jax.tree.leaves(in_batched[0])):  # a batch of tracks: per car
+            fn = jax.vmap(lambda *a: scan_batch(*a, window, chunk, near)[0][0])
+            args = [
+                a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+                for a, b in zip((x, y, yaw, s_hint), in_batched[1:], strict=True)
+            ]
+            tracks = jax.tree.map(
+                lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape),
+                track,
+                in_batched[0],
+            )
+            one = [a[:, None] for a in args]
+            return fn(tracks, *one), True
+        args = [
+            a if b else jnp.broadcast_to(a, (axis_size,))
+            for a, b in zip((x, y, yaw, s_hint), in_batched[1:], strict=True)
+        ]
+        return scan_batch(track, *args, window, chunk, near)[0], True
+
+    @op.defjvp
+    def op_jvp(primals, tangents):
+        def brute(track, x, y, yaw, s_hint):
+            ang = yaw + jnp.asarray(RAY_ANGLES, jnp.float32)
+            return _brute_rays(track, x, y, ang, s_hint, window)
+
+        return op(*primals), jax.jvp(brute, primals, tangents)[1]
+
+    return op
 
 
 def scan(
@@ -238,12 +480,17 @@ def scan(
     s_hint,
     window: int = WINDOW,
     chunk: int = 32,
-    candidates: int = 4,
+    near: int = NEAR,
 ):
     """Distances from the CG to the first road edge along the 17 lidar rays.
 
-    For one car; `jax.vmap` it over cars (the track-only work is shared). Rays from
-    -90 deg (right) to +90 deg (left) relative to ``yaw`` every 11.25 deg.
+    For one car; `jax.vmap` it over cars: under vmap it runs as one batched scan
+    (`scan_batch`: the fast pass, then the box method and the brute force for the
+    rays the fast pass cannot certify), so every ray reads the first crossing with
+    the edge segments within ``window`` of the car (module doc). Rays from -90 deg
+    (right) to +90 deg (left) relative to ``yaw`` every 11.25 deg. Differentiable:
+    derivatives come from a brute-force scan of the window (far dearer than the scan
+    itself; nothing in training differentiates the lidar).
 
     Args:
         track: the track.
@@ -253,9 +500,10 @@ def scan(
         window: [-] static half width, in samples of arc around the car's (metres
             at the loaders' default 1 m spacing), of the edges a ray can meet.
         chunk: [-] static number of edge segments per box.
-        candidates: [-] static number of boxes tested exactly per ray.
+        near: [-] static number of chunks to either side of the car's in the fast
+            pass.
 
     Returns:
         [17] float32 distances [m], capped at 300.
     """
-    return scan_checked(track, x, y, yaw, s_hint, window, chunk, candidates)[0]
+    return _scan_op(int(window), int(chunk), int(near))(track, x, y, yaw, s_hint)

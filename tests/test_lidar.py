@@ -1,5 +1,6 @@
 """The 17-ray lidar: analytic cases and a brute force over all edge segments."""
 
+import dataclasses
 import math
 
 import jax
@@ -12,7 +13,20 @@ from a4wd_jax import track as tk
 from tests.conftest import shared_file
 from tests.test_track import WHEEL_2
 
-SCAN = jax.jit(jax.vmap(li.scan_checked, in_axes=(None, 0, 0, 0, 0)))
+SCAN = jax.jit(jax.vmap(li.scan_checked, in_axes=(None, 0, 0, 0, 0)))  # box method
+FAST = jax.jit(jax.vmap(li.scan, in_axes=(None, 0, 0, 0, 0)))  # what the env runs
+IMPLS = ["box", "fast"]
+
+
+def scan_with(impl, *args):
+    """(distances, certified) of the box method, or of `scan` (exact by construction,
+    so certified everywhere)."""
+    if impl == "box":
+        return SCAN(*args)
+    dist = FAST(*args)
+    return dist, jnp.ones(dist.shape, bool)
+
+
 PROJECT = jax.jit(jax.vmap(tk.project, in_axes=(None, 0, 0, 0)))
 
 
@@ -45,13 +59,14 @@ def test_ray_layout():
     assert li.RAY_ANGLES[0] == -math.pi / 2 and li.RAY_ANGLES[8] == 0.0
 
 
-def test_analytic_straight_and_circle():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_analytic_straight_and_circle(impl):
     # Straight: the first straight of a long stadium, along +x, edges at y = +-6.
     trk = tk.stadium(600.0, 60.0)
     x = jnp.array([100.0, 100.0, 100.0])
     y = jnp.array([0.0, 2.0, -7.0])  # centre, left of centre, off the road right
     yaw = jnp.zeros(3)
-    dist, ok = SCAN(trk, x, y, yaw, x)
+    dist, ok = scan_with(impl, trk, x, y, yaw, x)
     dist, ok = np.asarray(dist), np.asarray(ok)
     assert ok.all()
     a = li.RAY_ANGLES
@@ -73,7 +88,7 @@ def test_analytic_straight_and_circle():
     # Circle R = 100 (centre (0, 100)), car on the centre line at the origin facing
     # +x: the straight-ahead ray hits the outer edge (R + 6) at sqrt(106^2 - 100^2).
     trk = tk.circle(100.0, spacing=0.5)
-    dist, ok = SCAN(trk, jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), jnp.zeros(1))
+    dist, ok = scan_with(impl, trk, *(jnp.zeros(1),) * 4)
     dist = np.asarray(dist)[0]
     assert np.asarray(ok).all()
     # The polylines' chords sit inside the arcs by R (1 - cos(dphi / 2)) < 1 mm.
@@ -84,7 +99,8 @@ def test_analytic_straight_and_circle():
     assert abs(dist[0] - 6.0) < 1e-3
 
 
-def test_matches_brute_force_on_brondehach():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_matches_brute_force_on_brondehach(impl):
     trk = tk.load("brondehach")
     rng = np.random.default_rng(3)
     n = 160
@@ -97,7 +113,7 @@ def test_matches_brute_force_on_brondehach():
     yaw = h + rng.normal(0.0, 0.6, n)
     yaw[-10:] += math.pi  # some cars facing backwards
     s, _, _ = jax.vmap(tk.project, in_axes=(None, 0, 0, 0))(trk, x, y, s0)
-    dist, ok = SCAN(trk, x, y, yaw, s)
+    dist, ok = scan_with(impl, trk, x, y, yaw, s)
     dist = np.asarray(dist)
     assert np.asarray(ok).mean() > 0.999
     want = np.stack([brute(trk, x[i], y[i], yaw[i]) for i in range(n)])
@@ -105,7 +121,8 @@ def test_matches_brute_force_on_brondehach():
     assert np.all((dist >= 0.0) & (dist <= 300.0))
 
 
-def test_off_road_entry_near_the_road():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_off_road_entry_near_the_road(impl):
     # Just off the road (|track_pos| up to 1.2), rays that cross the nearby road.
     trk = tk.load("brondehach")
     rng = np.random.default_rng(4)
@@ -117,7 +134,7 @@ def test_off_road_entry_near_the_road():
     y = np.asarray(tk.interp(trk, trk.y, s0)) + np.cos(h) * d0
     # Face the road: the rays on the road side enter it.
     yaw = h - np.sign(d0) * math.pi / 2 + rng.normal(0.0, 0.3, n)
-    dist, ok = SCAN(trk, x, y, yaw, s0)
+    dist, ok = scan_with(impl, trk, x, y, yaw, s0)
     dist = np.asarray(dist)
     for i in range(n):
         want = brute(trk, x[i], y[i], yaw[i])
@@ -132,7 +149,8 @@ def arc_lag(trk, s):
     return np.abs((ds + L / 2) % L - L / 2)
 
 
-def test_window_is_exact_in_arc_length():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_window_is_exact_in_arc_length(impl):
     # From the middle of a circle every ray meets the inner edge 94 m away, at the
     # sample its direction points to: only the rays whose hit lies within `window`
     # samples of the car's sample may see it, wherever the car sits in its chunk.
@@ -142,12 +160,12 @@ def test_window_is_exact_in_arc_length():
     i0 = rng.integers(0, trk.n, n)
     hint = (i0 + 0.5) * float(trk.spacing)
     yaw = rng.uniform(-math.pi, math.pi, n)
+    fn = li.scan_checked if impl == "box" else li.scan
     scan = jax.jit(
-        jax.vmap(
-            lambda *a: li.scan_checked(*a, window=window), in_axes=(None, 0, 0, 0, 0)
-        )
+        jax.vmap(lambda *a: fn(*a, window=window), in_axes=(None, 0, 0, 0, 0))
     )
-    dist, ok = scan(trk, jnp.zeros(n), jnp.full(n, 100.0), jnp.asarray(yaw), hint)
+    out = scan(trk, jnp.zeros(n), jnp.full(n, 100.0), jnp.asarray(yaw), hint)
+    dist, ok = out if impl == "box" else (out, jnp.ones(out.shape, bool))
     dist, ok = np.asarray(dist), np.asarray(ok)
     assert ok.mean() > 0.95
     seen = 0
@@ -171,7 +189,7 @@ def figure_eight(radius=150.0):
     return tk.from_pieces(pieces, name="figure-eight")
 
 
-def _check_crossing(trk, along, lateral, seed):
+def _check_crossing(trk, along, lateral, seed, impl):
     """Poses near the crossing on both passes read only their own pass's edges."""
     ((s_a, s_b),) = tk.crossings(trk)
     L = float(trk.length)
@@ -185,7 +203,7 @@ def _check_crossing(trk, along, lateral, seed):
     yaw = h + rng.normal(0.0, 0.4, s0.size)
     s, _, _ = PROJECT(trk, x, y, s0)
     np.testing.assert_allclose((np.asarray(s) - s0 + L / 2) % L - L / 2, 0, atol=0.5)
-    dist, ok = SCAN(trk, x, y, yaw, s)
+    dist, ok = scan_with(impl, trk, x, y, yaw, s)
     dist, ok = np.asarray(dist), np.asarray(ok)
     assert ok.all()
     blocked = 0
@@ -197,30 +215,34 @@ def _check_crossing(trk, along, lateral, seed):
     return blocked
 
 
-def test_figure_eight_crossing_does_not_block_the_rays():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_figure_eight_crossing_does_not_block_the_rays(impl):
     trk = figure_eight()
     along = [-250.0, -120.0, -40.0, -8.0, 0.0, 6.0, 40.0]
-    blocked = _check_crossing(trk, along, [-4.5, 0.0, 3.5], seed=8)
+    blocked = _check_crossing(trk, along, [-4.5, 0.0, 3.5], seed=8, impl=impl)
     assert blocked > 30  # the other pass's edges would have cut these rays short
     # On the crossing, looking ahead along +x: the outer edge of the left turn
     # (centre (225, 150), radius 156) at 150 + sqrt(156^2 - 150^2) m; a lidar that
     # looked at the whole track would stop at the other pass's edge, x = 81.
     ahead = math.sqrt(156.0**2 - 150.0**2) + 150.0
     args = (trk, jnp.array([75.0]), jnp.zeros(1), jnp.zeros(1), jnp.array([75.0]))
-    assert abs(float(SCAN(trk, *args[1:])[0][0, 8]) - ahead) < 0.02
+    assert abs(float(scan_with(impl, trk, *args[1:])[0][0, 8]) - ahead) < 0.02
     whole = jax.jit(
         jax.vmap(lambda *a: li.scan(*a, window=trk.n // 2), in_axes=(None, 0, 0, 0, 0))
     )
     assert abs(float(whole(*args)[0, 8]) - 6.0) < 1e-3
 
 
-def test_wheel_2_crossing_does_not_block_the_rays():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_wheel_2_crossing_does_not_block_the_rays(impl):
     if not WHEEL_2.exists():
         pytest.skip(
             f"TORCS's wheel-2 not installed ({WHEEL_2}; `apt-get install torcs-data`)"
         )
     trk = tk.load(WHEEL_2)
-    blocked = _check_crossing(trk, [-60.0, -15.0, 0.0, 10.0], [-4.0, 0.0, 4.0], seed=9)
+    blocked = _check_crossing(
+        trk, [-60.0, -15.0, 0.0, 10.0], [-4.0, 0.0, 4.0], seed=9, impl=impl
+    )
     assert blocked > 10
 
 
@@ -276,6 +298,7 @@ def check_grid(trk, poses, window=li.WINDOW):
     x, y, yaw, s = poses
     dist, ok = SCAN(trk, x, y, yaw, s)
     dist, ok = np.asarray(dist, np.float64), np.asarray(ok)
+    fast = np.asarray(FAST(trk, x, y, yaw, s), np.float64)
     i0 = np.floor(np.mod(s, float(trk.length)) / float(trk.spacing)).astype(int) % trk.n
     long = grazing = 0
     for k in range(len(x)):
@@ -286,7 +309,7 @@ def check_grid(trk, poses, window=li.WINDOW):
         want, sin = brute_hits(trk, *(float(v) for v in (x[k], y[k], yaw[k])), keep)
         cot = np.sqrt(np.maximum(1.0 - sin**2, 0.0)) / np.maximum(sin, 1e-9)
         tol = 1e-3 + DIRECTION_ULP * want * cot
-        bad = np.abs(dist[k] - want) > tol
+        bad = (np.abs(dist[k] - want) > tol) | (np.abs(fast[k] - want) > tol)
         assert not bad.any(), (
             k,
             x[k],
@@ -294,6 +317,7 @@ def check_grid(trk, poses, window=li.WINDOW):
             yaw[k],
             s[k],
             dist[k][bad],
+            fast[k][bad],
             want[bad],
             ok[k][bad],
         )
@@ -330,3 +354,103 @@ def test_dense_grid_on_the_figure_eight_within_a_millimetre():
     tp = np.array([-1.2, -0.6, 0.0, 0.7, 1.2])
     dy = np.array([0.0, 0.3, -0.7, math.pi])
     check_grid(trk, grid_poses(trk, s0, tp, dy))
+
+
+# ------------------------------------------------------------------------------------
+# The batched scan's passes (module doc, 4.)
+
+
+def random_poses(trk, n, seed):
+    """n cars on and next to the road (|track_pos| <= 1.2), any heading."""
+    rng = np.random.default_rng(seed)
+    return grid_poses(
+        trk,
+        rng.uniform(0.0, float(trk.length), n),
+        rng.uniform(-1.2, 1.2, 1),
+        rng.normal(0.0, 0.8, 1),
+    )
+
+
+def test_every_pass_of_the_batched_scan_reads_the_same_as_a_brute_force():
+    trk = tk.load("brondehach")
+    rng = np.random.default_rng(11)
+    n = 256
+    s0 = rng.uniform(0.0, float(trk.length), n)
+    tp = rng.uniform(-1.2, 1.2, n)
+    poses = [np.empty(n, np.float32) for _ in range(4)]
+    for k in range(n):  # one pose per (s0, track_pos, heading) draw
+        one = grid_poses(trk, s0[k : k + 1], tp[k : k + 1], rng.normal(0, 0.8, 1))
+        for a, b in zip(poses, one, strict=True):
+            a[k] = b[0]
+    x, y, yaw, s = (jnp.asarray(a) for a in poses)
+    batch = jax.jit(li.scan_batch, static_argnames=("capacity", "candidates"))
+    # Defaults; tiny batches for the passes that redo rays (several loop rounds);
+    # one candidate box for the box method, so that the brute force answers many.
+    runs = [{}, dict(capacity=(7, 3)), dict(candidates=1)]
+    outs = [batch(trk, x, y, yaw, s, **kw) for kw in runs]
+    levels = [np.bincount(np.asarray(lv).ravel(), minlength=3) for _, lv in outs]
+    assert levels[0][0] > 0.8 * n * 17 and levels[0][1] > 0  # fast pass, box method
+    assert levels[2][2] > 20  # the brute force
+    i0 = np.floor(np.mod(s, float(trk.length)) / float(trk.spacing)).astype(int)
+    for k in range(n):
+        lag = (np.arange(trk.n) - i0[k]) % trk.n
+        keep = (lag <= li.WINDOW) | (lag >= trk.n - li.WINDOW)
+        want, sin = brute_hits(trk, *(float(v[k]) for v in (x, y, yaw)), keep)
+        cot = np.sqrt(np.maximum(1.0 - sin**2, 0.0)) / np.maximum(sin, 1e-9)
+        tol = 1e-3 + DIRECTION_ULP * want * cot
+        for (dist, _), kw in zip(outs, runs, strict=True):
+            got = np.asarray(dist[k], np.float64)
+            assert np.all(np.abs(got - want) <= tol), (kw, k, got, want)
+
+
+def test_scan_of_one_car_is_the_batched_scan():
+    trk = tk.load("brondehach")
+    x, y, yaw, s = random_poses(trk, 1, seed=12)
+    many = [jnp.asarray(np.repeat(a, 3)) for a in (x, y, yaw, s)]
+    one = jax.jit(li.scan)(trk, *(jnp.asarray(a[0]) for a in (x, y, yaw, s)))
+    batched = np.asarray(FAST(trk, *many))
+    np.testing.assert_array_equal(np.asarray(one), batched[0])
+    # A batch of tracks (here one track, moved by (dx, 0) per car) scans per car.
+    dx = jnp.array([0.0, 50.0, -20.0])
+    moved = jax.tree.map(lambda a: jnp.stack([a] * 3), trk)
+    moved = dataclasses.replace(moved, x=moved.x + dx[:, None])
+    per_track = jax.jit(jax.vmap(li.scan))(moved, many[0] + dx, *many[1:])
+    np.testing.assert_allclose(np.asarray(per_track), batched, atol=2e-3)
+
+
+def test_patch_redoes_only_the_rays_asked_in_batches():
+    values = jnp.arange(10.0)
+    todo = jnp.array([1, 0, 1, 1, 0, 1, 1, 0, 1, 1], bool)
+    out, unsure = li._patch(
+        values, todo, lambda v: (-v, v < 5.0), (values,), capacity=3
+    )
+    np.testing.assert_array_equal(
+        out, np.where(todo, -np.arange(10.0), np.arange(10.0))
+    )
+    np.testing.assert_array_equal(unsure, todo & (np.arange(10) >= 5))
+
+
+def test_scan_derivatives_match_the_straight_road():
+    # On the stadium's straight (edges y = +-6, along +x) a left ray at angle a + yaw
+    # from (x, y) reads (6 - y) / sin(a + yaw): d/dy = -1 / sin, d/dyaw = -(6 - y)
+    # cos / sin^2, d/dx = 0.
+    trk = tk.stadium(600.0, 60.0)
+    x, y, yaw = 100.0, 1.0, 0.1
+    a = li.RAY_ANGLES + yaw
+    left = (a > 0.3) & (a < 2.8)
+    want_y = -1.0 / np.sin(a)
+    want_yaw = -(6.0 - y) * np.cos(a) / np.sin(a) ** 2
+
+    def rays(p):
+        return li.scan(trk, p[0], p[1], p[2], p[0])
+
+    jac = np.asarray(jax.jit(jax.jacfwd(rays))(jnp.array([x, y, yaw])))
+    np.testing.assert_allclose(jac[left, 0], 0.0, atol=1e-4)
+    np.testing.assert_allclose(jac[left, 1], want_y[left], rtol=1e-3)
+    np.testing.assert_allclose(jac[left, 2], want_yaw[left], rtol=1e-3)
+    # Reverse mode, batched: the gradient of a sum over cars is each car's row sum.
+    poses = jnp.tile(jnp.array([x, y, yaw]), (2, 1))
+    grad = jax.jit(jax.grad(lambda p: jax.vmap(rays)(p)[:, left].sum()))(poses)
+    np.testing.assert_allclose(
+        np.asarray(grad), np.tile(jac[left].sum(0), (2, 1)), rtol=1e-4
+    )
