@@ -47,14 +47,15 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
    95 m behind the car to 64 to 95 m ahead, against the window's 897 m), and only
    the one box each ray enters first is tested exactly. Its answer is certified when
    the crossing comes no later than the ray's next box entry among those chunks and
-   no farther than the car's distance to the boxes of the rest of the window (a crossing there is at least that far). On
-   brondehach's random starts 94 % of the rays are certified so; the others are
-   gathered into a static batch (``jnp.nonzero(size=...)``) and redone by the box
-   method of 3., and the rare ray that is still uncertified there by a brute force
-   over every segment of the window (a while loop takes more batches when there are
-   more rays than a batch holds). So every ray reads the first crossing with the
-   segments within ``window``, whichever pass answers it, at about a third of the
-   box method's cost for a batch.
+   no farther than the car's distance to the boxes of the rest of the window (a
+   crossing there is at least that far). On brondehach's random starts 94 % of the
+   rays are certified so; the others are gathered into a static batch
+   (``jnp.nonzero(size=...)``) and redone by the box method of 3., and the rare ray
+   that is still uncertified there by a brute force over every segment of the
+   window (a while loop takes more batches when there are more rays than a batch
+   holds). So every ray reads the first crossing with the segments within
+   ``window``, whichever pass answers it, at about a third of the box method's cost
+   for a batch.
 """
 
 from __future__ import annotations
