@@ -54,14 +54,14 @@ def main():
     def project(trk, x, y, hint):
         return jax.vmap(track.project, in_axes=(None, 0, 0, 0))(trk, x, y, hint)
 
-    def make_step(**kw):
-        scan = functools.partial(lidar.scan, **kw)
+    def make_step(fn, **kw):
+        scan = functools.partial(fn, **kw)
 
         @jax.jit
         def step(trk, x, y, yaw, hint):
             s, d, h = jax.vmap(track.project, in_axes=(None, 0, 0, 0))(trk, x, y, hint)
             rays = jax.vmap(scan, in_axes=(None, 0, 0, 0, 0))(trk, x, y, yaw, s)
-            return s, d, h, rays
+            return s, d, h, jax.tree.leaves(rays)[0]
 
         return step
 
@@ -74,14 +74,17 @@ def main():
     print(f"physics budget (25 steps at 4e6 physics steps/s): {budget:.2f} ms")
     print(f"{'what':44s} {'ms/call':>9s} {'us/car':>8s} {'of budget':>10s}")
     rows = [("project (window 16)", timed(project, (trk, x, y, hint), args.repeats))]
-    for kw in (
-        dict(),
-        dict(chunk=16, candidates=4),
-        dict(chunk=32, candidates=2),
-        dict(window=120, chunk=32, candidates=3),
-    ):
-        step = make_step(**kw)
-        label = "project + scan " + (
+    # `scan` (the env's: fast pass + re-scans) and the box method alone.
+    variants = [
+        ("scan", lidar.scan, dict()),
+        ("scan", lidar.scan, dict(near=1)),
+        ("scan", lidar.scan, dict(near=3)),
+        ("box method", lidar.scan_checked, dict()),
+        ("box method", lidar.scan_checked, dict(candidates=2)),
+    ]
+    for name, fn, kw in variants:
+        step = make_step(fn, **kw)
+        label = f"project + {name} " + (
             ", ".join(f"{k}={v}" for k, v in kw.items()) or "(defaults)"
         )
         rows.append((label, timed(step, (trk, x, y, yaw, hint), args.repeats)))
