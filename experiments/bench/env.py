@@ -31,13 +31,18 @@ from dynamics import cpu_name  # experiments/bench/dynamics.py
 from a4wd_jax import lidar, make_env, wrappers
 
 
-def best_of(fn, *args, repeats: int) -> float:
+def best_of(fn, *args, repeats: int, calls: int = 1) -> float:
+    """Seconds per call: the best of ``repeats`` timings of ``calls`` calls in a row
+    (after a compiling warm-up). Calls of a few ms need several per timing: one
+    call's time on this shared machine varies by 2 x."""
     jax.block_until_ready(fn(*args))
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
+        for _ in range(calls):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - t0) / calls)
     return best
 
 

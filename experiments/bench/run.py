@@ -25,8 +25,9 @@ package versions):
   for this checkout and the baseline.
 
 The protocol is fixed (random starts, uniform random actions, auto-reset included);
-timings are the best of ``--repeats`` calls after a compiling warm-up, except the
-training iteration's: the mean of ``LOOP_ITERATIONS`` consecutive iterations of
+timings are the best of ``--repeats`` calls after a compiling warm-up (the lidar
+alone and the resets alone, a few ms each: of ``SHORT_CALLS`` calls in a row), except
+the training iteration's: the mean of ``LOOP_ITERATIONS`` consecutive iterations of
 staggered envs (one iteration's cost varies with the episodes' phases). Run it in a
 quiet window: the load averages are recorded before and after every measurement.
 """
@@ -56,16 +57,18 @@ SUBSTEPS = 25  # physics steps per agent step (0.05 s at 500 Hz)
 TRAIN_STEPS = {"cpu": 1_048_576, "paper": 245_760}
 # Consecutive compiled iterations averaged per preset (paper: ~40 s each here).
 LOOP_ITERATIONS = {"cpu": 8, "paper": 2}
+# Calls per timing of the lidar alone and the resets alone (each call a few ms).
+SHORT_CALLS = 10
 
 
 # -- measurements, each run in a fresh process (``--worker``) -------------------------
 # They use only the API that both this checkout and the baseline have.
 
 
-def _best_of(fn, *args, repeats: int) -> float:
+def _best_of(fn, *args, repeats: int, calls: int = 1) -> float:
     from env import best_of  # experiments/bench/env.py
 
-    return best_of(fn, *args, repeats=repeats)
+    return best_of(fn, *args, repeats=repeats, calls=calls)
 
 
 def measure_env(car: str, envs: int, steps: int, repeats: int) -> dict:
@@ -145,14 +148,16 @@ def measure_lidar(envs: int, repeats: int) -> dict:
     ps = reset(keys).pipeline_state
     car = ps.car
     scan = jax.jit(jax.vmap(lidar.scan, in_axes=(None, 0, 0, 0, 0)))
-    dt = _best_of(scan, env.track, car.x, car.y, car.yaw, ps.s, repeats=repeats)
+    args = (env.track, car.x, car.y, car.yaw, ps.s)
+    dt = _best_of(scan, *args, repeats=repeats, calls=SHORT_CALLS)
     return {"scans_per_s": envs / dt}
 
 
 def measure_reset(envs: int, repeats: int) -> dict:
     """Random-start resets/s of a whole batch (observation and lidar scan included)."""
     env, reset, keys = _random_starts(envs)
-    return {"resets_per_s": envs / _best_of(reset, keys, repeats=repeats)}
+    dt = _best_of(reset, keys, repeats=repeats, calls=SHORT_CALLS)
+    return {"resets_per_s": envs / dt}
 
 
 def measure_train_loop(preset: str, envs: int, iterations: int) -> dict:
