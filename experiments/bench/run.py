@@ -22,7 +22,12 @@ package versions):
 * training env steps/s of the ``cpu`` and ``paper`` presets at 2048 envs: the
   compiled iteration alone, and end to end (``python -m a4wd_jax.train`` for
   ``--train-steps`` env steps, compilation, evaluation laps and checkpoints included),
-  for this checkout and the baseline.
+  for this checkout and the baseline;
+* brax's ``ppo.train`` doing the ``paper`` preset's work on the same env;
+* the float32 matmul reference (the best GFLOP/s of square products, n = 512 to
+  4096) and each preset's network GFLOP/s in its compiled iteration (env steps/s
+  times `network_flops`, an analytic count of the dense layers' FLOPs per env
+  step), as a fraction of it.
 
 The protocol is fixed (random starts, uniform random actions, auto-reset included);
 timings are the best of ``--repeats`` calls after a compiling warm-up (the lidar
@@ -229,11 +234,57 @@ def measure_brax(envs: int, iterations: int) -> dict:
     return {"env_steps_per_s": done[-1], "all_sps": done}
 
 
+def measure_matmul(sizes: list, repeats: int) -> dict:
+    """Float32 matmul GFLOP/s (2 n^3 per product) of square n x n products: the
+    machine's reference for how fast dense layers can run here."""
+    import jax
+    import jax.numpy as jnp
+
+    rates = {}
+    for n in sizes:
+        a = jax.random.normal(jax.random.PRNGKey(n), (n, n), jnp.float32)
+        b = jax.random.normal(jax.random.PRNGKey(n + 1), (n, n), jnp.float32)
+        mm = jax.jit(jnp.matmul)
+        calls = max(1, int(2e9 // (2 * n**3)))  # about 2 GFLOP per timing
+        rates[str(n)] = (
+            2 * n**3 / _best_of(mm, a, b, repeats=repeats, calls=calls) / 1e9
+        )
+    best = max(rates, key=rates.get)
+    return {"gflops": rates[best], "best_size": int(best), "gflops_by_size": rates}
+
+
+def network_flops(preset: str, car: str = "active") -> dict:
+    """Model FLOPs of the actor-critic per env step of training (analytic).
+
+    Dense layers only (2 per multiply-add, biases and activations left out): the
+    rollout runs one forward pass per env step, every epoch one forward and one
+    backward pass (counted as 2 forward passes) per sample.
+    """
+    from a4wd_jax import config as cfg
+    from a4wd_jax import make_env
+
+    c = cfg.preset(preset)
+    env = make_env(car)
+    obs, act = env.observation_size, env.action_size
+    head = 2 * act if c.policy_dist == "beta" else act
+    widths = [obs, *c.trunk]
+    macs = sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+    macs += widths[-1] * head
+    value = [widths[-1], *c.value_layers, 1]
+    macs += sum(a * b for a, b in zip(value[:-1], value[1:], strict=True))
+    forward = 2 * macs
+    return {
+        "forward_flops_per_sample": forward,
+        "flops_per_env_step": forward * (1 + 3 * c.num_epochs),
+    }
+
+
 MEASURES = {
     "brax_ppo": measure_brax,
     "env": measure_env,
     "physics": measure_physics,
     "lidar": measure_lidar,
+    "matmul": measure_matmul,
     "reset": measure_reset,
     "train_loop": measure_train_loop,
 }
@@ -505,6 +556,11 @@ def run_all(args) -> dict:
         if "paper" in args.presets and not args.no_brax:
             spec = {"kind": "brax_ppo", "envs": n, "iterations": args.brax_iterations}
             train[("today", "paper", "brax")] = measure(ROOT, spec, log)
+    if not args.no_matmul:
+        print("float32 matmul reference")
+        spec = {"kind": "matmul", "sizes": [512, 1024, 2048, 4096], "repeats": 3}
+        results["matmul"] = measure(ROOT, spec, log)
+        results["network_flops"] = {p: network_flops(p) for p in args.presets}
     results["machine"]["load_at_end"] = load()
     results["table"] = table(args, today, side, results, train)
     return results
@@ -580,6 +636,23 @@ def table(args, today, side, results, train) -> list[list[str]]:
         ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
         ratio = f"{ours / brax:.2f}" if ours else "-"
         note("brax ppo.train, the paper preset's work, compiled", f"{brax:,.0f}", ratio)
+    mm = results.get("matmul")
+    if mm:
+        note(
+            f"float32 matmul GFLOP/s, best of n = 512-4096 (n = {mm['best_size']})",
+            f"{mm['gflops']:,.1f}",
+        )
+        for preset in args.presets:
+            rate = _rate(train.get(("today", preset, "loop")), "env_steps_per_s")
+            flops = results["network_flops"][preset]["flops_per_env_step"]
+            if rate:
+                gf = rate * flops / 1e9
+                note(
+                    f"{preset} preset's compiled iteration, network GFLOP/s "
+                    "(x: of the matmul reference)",
+                    f"{gf:,.1f}",
+                    f"{gf / mm['gflops']:.2f}",
+                )
     t = results["torcs"]
     per_core = results["ours_per_core"]["agent_steps_per_s"]
     note(f"ours, one process per core, {n} envs each", f"{per_core:,.0f}")
@@ -639,6 +712,7 @@ def main() -> None:
     p.add_argument("--torcs-laps", type=int, default=20)
     p.add_argument("--no-train", action="store_true")
     p.add_argument("--no-brax", action="store_true")
+    p.add_argument("--no-matmul", action="store_true")
     p.add_argument("--brax-iterations", type=int, default=6)
     p.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     p.add_argument(
