@@ -89,9 +89,12 @@ def _edge_chunks(track: Track, chunk: int):
     n = track.n
     n_chunks = -(-n // chunk)
     # Static vertex indices; segments past the end are zero-length at vertex 0.
-    j = np.arange(n_chunks * chunk + 1)
-    j = np.where(j < n, j, 0)
-    idx = np.stack([j[c * chunk : c * chunk + chunk + 1] for c in range(n_chunks)])
+    # (Built from iotas, not numpy constants: `scan`'s custom_vmap body must hold no
+    # constants, or a vmapped lax.cond with a batched predicate cannot batch it.)
+    shape = (n_chunks, chunk + 1)
+    idx = jax.lax.broadcasted_iota(jnp.int32, shape, 0) * chunk
+    idx = idx + jax.lax.broadcasted_iota(jnp.int32, shape, 1)
+    idx = jnp.where(idx < n, idx, 0)
     xl, yl, xr, yr = edges(track)
     vx = jnp.stack([xl[idx], xr[idx]])
     vy = jnp.stack([yl[idx], yr[idx]])
@@ -138,31 +141,46 @@ def _ray_segments(px, py, rx, ry, ax, ay, bx, by):
     return jnp.where(hit, num_t / jnp.where(hit, den_a, 1.0), jnp.inf)
 
 
-def _window_chunks(i0, window: int, chunk: int, n_chunks: int):
+def _half_window(window: int, chunk: int, n: int) -> int:
+    """Chunks to either side of the car's that hold every segment within ``window``.
+
+    The last chunk is padded (``_edge_chunks``): a window that crosses the start line
+    reaches ``pad`` segments farther in chunk positions than in segments, so the
+    count is ``ceil((window + pad) / chunk)`` (floor(a + b) <= floor(a) + ceil(b)).
+    """
+    pad = -(-n // chunk) * chunk - n
+    return int(math.ceil((window + pad) / chunk))
+
+
+def _window_chunks(i0, window: int, chunk: int, n: int):
     """Chunk ids [W] that hold the segments within ``window`` of sample ``i0``."""
-    half = int(math.ceil(window / chunk))
+    n_chunks = -(-n // chunk)
+    half = _half_window(window, chunk, n)
     if 2 * half + 1 >= n_chunks:
         return jnp.arange(n_chunks, dtype=jnp.int32)
     c0 = i0 // chunk
     return (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks
 
 
-def _split_window(i0, window: int, chunk: int, near: int, n_chunks: int):
+def _split_window(i0, window: int, chunk: int, near: int, n: int):
     """The fast pass's chunks: the ``near`` ones to either side of the car's, and the
     rest of the window's (``far``, possibly empty), as ids [Wn] and [Wf]."""
-    half = int(math.ceil(window / chunk))
+    n_chunks = -(-n // chunk)
+    half = _half_window(window, chunk, n)
     c0 = i0 // chunk
     if 2 * near + 1 >= n_chunks or near >= half:
-        return _window_chunks(i0, window, chunk, n_chunks), None
-    near_off = np.arange(-near, near + 1)
+        return _window_chunks(i0, window, chunk, n), None
+    near_off = jnp.arange(-near, near + 1, dtype=jnp.int32)
     if 2 * half + 1 >= n_chunks:
-        far_off = np.arange(near + 1, n_chunks - near)
+        far_off = jnp.arange(near + 1, n_chunks - near, dtype=jnp.int32)
     else:
-        far_off = np.concatenate(
-            [np.arange(-half, -near), np.arange(near + 1, half + 1)]
+        far_off = jnp.concatenate(
+            [
+                jnp.arange(-half, -near, dtype=jnp.int32),
+                jnp.arange(near + 1, half + 1, dtype=jnp.int32),
+            ]
         )
-    ids = (c0 + jnp.asarray(near_off, jnp.int32)) % n_chunks
-    return ids, (c0 + jnp.asarray(far_off, jnp.int32)) % n_chunks
+    return (c0 + near_off) % n_chunks, (c0 + far_off) % n_chunks
 
 
 def _sample_index(track: Track, s_hint):
@@ -212,15 +230,17 @@ def _box_distance(box, x, y):
 def _tag(key):
     """Keys [R, B] with their box's index in the 7 low mantissa bits, so that a float
     minimum also says which box (XLA's CPU backend reduces floats much faster than it
-    runs argmin, top_k or integer reductions). The truncation lowers a key by less
-    than 2e-5 of its value, which keeps the exactness checks conservative; +1 keeps
-    the keys normal floats (the CPU flushes denormals to zero). Decode with `_untag`."""
+    runs argmin, top_k or integer reductions). The bits above them are rounded down
+    and lowered by one step of 128 ulp before the index goes in, so a decoded key is
+    below the true one by less than 256 ulp (3e-5 of its value) and never above it,
+    which keeps the exactness checks conservative; +1 keeps the keys normal floats
+    (the CPU flushes denormals to zero). Decode with `_untag`."""
     n_box = key.shape[-1]
     if n_box > 128:
         raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
     lane = jnp.arange(n_box, dtype=jnp.int32)
     bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
-    return jax.lax.bitcast_convert_type((bits & ~127) | lane, jnp.float32)
+    return jax.lax.bitcast_convert_type(((bits & ~127) - 128) | lane, jnp.float32)
 
 
 def _untag(tagged):
@@ -255,7 +275,7 @@ def _box_rays(track, x, y, ang, s_hint, window, chunk, candidates):
     (distance capped at 300, whether certified exact), each [R]."""
     vx, vy, box = _edge_chunks(track, chunk)
     i0 = _sample_index(track, s_hint)
-    ids = _window_chunks(i0, window, chunk, vx.shape[1])
+    ids = _window_chunks(i0, window, chunk, track.n)
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
@@ -280,7 +300,7 @@ def _fast_rays(track, x, y, ang, s_hint, window, chunk, near):
     at 300, whether certified equal to the box method's window answer), each [R]."""
     vx, vy, box = _edge_chunks(track, chunk)
     i0 = _sample_index(track, s_hint)
-    ids, far = _split_window(i0, window, chunk, near, vx.shape[1])
+    ids, far = _split_window(i0, window, chunk, near, track.n)
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
@@ -386,6 +406,7 @@ def scan_batch(
     near: int = NEAR,
     capacity: tuple[int, int] | None = None,
     candidates: int = 4,
+    angles=None,
 ):
     """`scan` for a batch of cars, with the pass that answered each ray.
 
@@ -398,6 +419,7 @@ def scan_batch(
         capacity: rays redone per batch by the box method and by the brute force
             (static; default N * 17 / 16 and N * 17 / 512, at least 64 and 8).
         candidates: boxes the box method tests exactly per ray (as `scan_checked`).
+        angles: [17] the rays' angles from the yaw [rad]; default `RAY_ANGLES`.
 
     Returns:
         (dist, level): [N, 17] float32 distances [m], capped at 300, and [N, 17]
@@ -407,8 +429,10 @@ def scan_batch(
     r = n_cars * N_RAYS
     if capacity is None:
         capacity = (max(64, r // 16), max(8, r // 512))
-    cap_box, cap_brute = (min(int(c), r) for c in capacity)
-    ang = yaw[:, None] + jnp.asarray(RAY_ANGLES, jnp.float32)  # [N, 17]
+    cap_box, cap_brute = (min(max(int(c), 1), r) for c in capacity)
+    if angles is None:
+        angles = jnp.asarray(RAY_ANGLES, jnp.float32)
+    ang = yaw[:, None] + angles  # [N, 17]
     dist, ok = jax.vmap(_fast_rays, in_axes=(None, 0, 0, 0, 0, None, None, None))(
         track, x, y, ang, s_hint, window, chunk, near
     )
@@ -435,19 +459,24 @@ def _scan_op(window: int, chunk: int, near: int):
     """`scan` for one static configuration: the batched fast path under `jax.vmap`
     (custom_vmap) and derivatives from the brute force (custom_jvp)."""
 
+    # The angles come in as an argument: the body must hold no constants (a vmapped
+    # lax.cond with a batched predicate batches them, and custom_vmap refuses that).
     @jax.custom_jvp
     @jax.custom_batching.custom_vmap
-    def op(track, x, y, yaw, s_hint):
+    def op(track, x, y, yaw, s_hint, angles):
         one = [jnp.reshape(a, (1,)) for a in (x, y, yaw, s_hint)]
-        return scan_batch(track, *one, window, chunk, near)[0][0]
+        return scan_batch(track, *one, window, chunk, near, angles=angles)[0][0]
 
     @op.def_vmap
-    def op_batched(axis_size, in_batched, track, x, y, yaw, s_hint):
+    def op_batched(axis_size, in_batched, track, x, y, yaw, s_hint, angles):
+        if in_batched[5]:  # copies of the same constant (a cond batched them)
+            angles = angles[0]
+        kw = dict(angles=angles)
         if any(jax.tree.leaves(in_batched[0])):  # a batch of tracks: per car
-            fn = jax.vmap(lambda *a: scan_batch(*a, window, chunk, near)[0][0])
+            fn = jax.vmap(lambda *a: scan_batch(*a, window, chunk, near, **kw)[0][0])
             args = [
                 a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-                for a, b in zip((x, y, yaw, s_hint), in_batched[1:], strict=True)
+                for a, b in zip((x, y, yaw, s_hint), in_batched[1:5], strict=True)
             ]
             tracks = jax.tree.map(
                 lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape),
@@ -458,15 +487,14 @@ def _scan_op(window: int, chunk: int, near: int):
             return fn(tracks, *one), True
         args = [
             a if b else jnp.broadcast_to(a, (axis_size,))
-            for a, b in zip((x, y, yaw, s_hint), in_batched[1:], strict=True)
+            for a, b in zip((x, y, yaw, s_hint), in_batched[1:5], strict=True)
         ]
-        return scan_batch(track, *args, window, chunk, near)[0], True
+        return scan_batch(track, *args, window, chunk, near, **kw)[0], True
 
     @op.defjvp
     def op_jvp(primals, tangents):
-        def brute(track, x, y, yaw, s_hint):
-            ang = yaw + jnp.asarray(RAY_ANGLES, jnp.float32)
-            return _brute_rays(track, x, y, ang, s_hint, window)
+        def brute(track, x, y, yaw, s_hint, angles):
+            return _brute_rays(track, x, y, yaw + angles, s_hint, window)
 
         return op(*primals), jax.jvp(brute, primals, tangents)[1]
 
@@ -507,4 +535,6 @@ def scan(
     Returns:
         [17] float32 distances [m], capped at 300.
     """
-    return _scan_op(int(window), int(chunk), int(near))(track, x, y, yaw, s_hint)
+    angles = jnp.asarray(RAY_ANGLES, jnp.float32)
+    op = _scan_op(int(window), int(chunk), int(near))
+    return op(track, x, y, yaw, s_hint, angles)

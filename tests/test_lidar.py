@@ -142,6 +142,24 @@ def test_off_road_entry_near_the_road(impl):
         np.testing.assert_allclose(dist[i, centre], want[centre], atol=0.05)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
+def test_window_across_the_start_line_with_a_padded_last_chunk(impl):
+    # A 1000 m circle: 1000 samples, so the last of 32 chunks of 32 segments is padded
+    # by 24. From the centre the straight-ahead ray meets the inner edge (R - 6 m away)
+    # at the sample it points to; at 440 and 445 samples of arc across s = 0 that
+    # sample is inside the window (448) and must be seen.
+    r = 1000.0 / (2.0 * math.pi)
+    trk = tk.circle(r)
+    assert trk.n == 1000
+    cases = [(980, 420), (20, 575), (500, 940)]  # (car's sample, sample hit)
+    yaw = jnp.array([(hit + 0.5) / r - math.pi / 2 for _, hit in cases])
+    hint = jnp.array([i0 + 0.5 for i0, _ in cases])
+    zeros = jnp.zeros(len(cases))
+    dist, ok = scan_with(impl, trk, zeros, zeros + r, yaw, hint)
+    assert np.asarray(ok)[:, 8].all()
+    np.testing.assert_allclose(np.asarray(dist)[:, 8], r - 6.0, atol=2e-3)
+
+
 def arc_lag(trk, s):
     """[N] periodic arc distance [m] from s to each sample."""
     ds = np.asarray(trk.s, np.float64) - s
@@ -416,6 +434,29 @@ def test_scan_of_one_car_is_the_batched_scan():
     moved = dataclasses.replace(moved, x=moved.x + dx[:, None])
     per_track = jax.jit(jax.vmap(li.scan))(moved, many[0] + dx, *many[1:])
     np.testing.assert_allclose(np.asarray(per_track), batched, atol=2e-3)
+
+
+def test_scan_under_a_vmapped_cond_with_a_batched_predicate():
+    # lax.cond batches every operand (constants of the branches included) when its
+    # predicate is batched; the scan's custom_vmap must still work there.
+    trk = tk.load("brondehach")
+    x, y, yaw, s = (jnp.asarray(a) for a in random_poses(trk, 4, seed=13))
+
+    def rays(x, y, yaw, s):
+        return jax.lax.cond(
+            x > 1e9,
+            lambda *a: jnp.zeros(17),
+            lambda *a: li.scan(trk, *a),
+            x,
+            y,
+            yaw,
+            s,
+        )
+
+    got = jax.jit(jax.vmap(rays))(x, y, yaw, s)
+    # (another compiled program may round a multiply-add differently: 1 ulp)
+    want = np.asarray(FAST(trk, x, y, yaw, s))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=2e-7, atol=0)
 
 
 def test_patch_redoes_only_the_rays_asked_in_batches():
