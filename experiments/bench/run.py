@@ -234,6 +234,49 @@ def measure_brax(envs: int, iterations: int) -> dict:
     return {"env_steps_per_s": done[-1], "all_sps": done}
 
 
+def measure_sb3(envs: int, iterations: int) -> dict:
+    """Stable-Baselines3's PPO training our env with the ``paper`` preset's settings.
+
+    ``a4wd_jax.sb3.make_ppo``: the paper's hyperparameters, the same shared-trunk
+    300-600-600 (+600 value) network (a features extractor), our env through the SB3
+    ``VecEnv`` adapter, PyTorch on the CPU with as many threads as cores. One
+    iteration (``envs`` x 49,152 / ``envs`` steps, then 10 epochs) warms up, the next
+    ``iterations`` are timed; the time in ``PPO.train`` (the update) is reported
+    apart from the rollout's.
+    """
+    import torch
+
+    from a4wd_jax import config as cfg
+    from a4wd_jax import sb3
+
+    torch.set_num_threads(os.cpu_count())
+    config = cfg.preset("paper", num_envs=envs)
+    batch = config.batch_size
+    model = sb3.make_ppo(config, batch * (iterations + 1), device="cpu")
+    update_s = [0.0]
+    train = model.train
+
+    def timed_train():
+        t = time.perf_counter()
+        train()
+        update_s[0] += time.perf_counter() - t
+
+    model.train = timed_train
+    model.learn(batch)  # warm-up: the env's compilation, torch's first calls
+    update_s[0] = 0.0
+    t0 = time.perf_counter()
+    model.learn(batch * iterations, reset_num_timesteps=False)
+    dt = time.perf_counter() - t0
+    return {
+        "env_steps_per_s": batch * iterations / dt,
+        "update_s_per_iteration": update_s[0] / iterations,
+        "rollout_s_per_iteration": (dt - update_s[0]) / iterations,
+        "batch_size": batch,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
 def measure_matmul(sizes: list, repeats: int) -> dict:
     """Float32 matmul GFLOP/s (2 n^3 per product) of square n x n products: the
     machine's reference for how fast dense layers can run here."""
@@ -286,6 +329,7 @@ MEASURES = {
     "lidar": measure_lidar,
     "matmul": measure_matmul,
     "reset": measure_reset,
+    "sb3_ppo": measure_sb3,
     "train_loop": measure_train_loop,
 }
 
@@ -556,6 +600,8 @@ def run_all(args) -> dict:
         if "paper" in args.presets and not args.no_brax:
             spec = {"kind": "brax_ppo", "envs": n, "iterations": args.brax_iterations}
             train[("today", "paper", "brax")] = measure(ROOT, spec, log)
+        if "paper" in args.presets and not args.no_sb3:
+            sb3_vs_ours(args, train, log)
     if not args.no_matmul:
         print("float32 matmul reference")
         spec = {"kind": "matmul", "sizes": [512, 1024, 2048, 4096], "repeats": 3}
@@ -564,6 +610,27 @@ def run_all(args) -> dict:
     results["machine"]["load_at_end"] = load()
     results["table"] = table(args, today, side, results, train)
     return results
+
+
+def sb3_vs_ours(args, train: dict, log: list) -> None:
+    """SB3's PPO and our ``paper`` preset, both at SB3's layout (``--sb3-envs`` envs x
+    49,152 / envs steps per rollout); skipped with one line where SB3 is missing."""
+    import importlib.util
+
+    missing = [
+        m for m in ("torch", "stable_baselines3") if not importlib.util.find_spec(m)
+    ]
+    if missing:
+        print(
+            f"  SB3: skipped ({', '.join(missing)} not installed; "
+            "pip install -e '.[bench]', see the README)"
+        )
+        return
+    n = args.sb3_envs
+    spec = {"kind": "sb3_ppo", "envs": n, "iterations": args.sb3_iterations}
+    train[("today", "paper", "sb3")] = measure(ROOT, spec, log)
+    spec = {"kind": "train_loop", "preset": "paper", "envs": n, "iterations": 2}
+    train[("today", "paper", "loop_sb3_layout")] = measure(ROOT, spec, log)
 
 
 def _rate(result: dict | None, key: str) -> float | None:
@@ -636,6 +703,29 @@ def table(args, today, side, results, train) -> list[list[str]]:
         ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
         ratio = f"{ours / brax:.2f}" if ours else "-"
         note("brax ppo.train, the paper preset's work, compiled", f"{brax:,.0f}", ratio)
+    sb3 = train.get(("today", "paper", "sb3"))
+    if sb3:
+        n = sb3["spec"]["envs"]
+        ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
+        same = _rate(
+            train.get(("today", "paper", "loop_sb3_layout")), "env_steps_per_s"
+        )
+        sps = sb3["env_steps_per_s"]
+        note(
+            f"SB3 PPO (torch {sb3['torch']}, {sb3['torch_threads']} threads), "
+            f"the paper preset's work, {n} envs (x: ours at {args.at} envs / SB3)",
+            f"{sps:,.0f}",
+            f"{ours / sps:.2f}" if ours else "-",
+        )
+        r, u = sb3["rollout_s_per_iteration"], sb3["update_s_per_iteration"]
+        note(f"SB3 PPO seconds per iteration: rollout {r:.1f}, update {u:.1f}", "")
+        if same:
+            note(
+                f"ours, paper preset, {n} envs (SB3's layout), compiled iteration "
+                "(x: / SB3)",
+                f"{same:,.0f}",
+                f"{same / sps:.2f}",
+            )
     mm = results.get("matmul")
     if mm:
         note(
@@ -653,6 +743,17 @@ def table(args, today, side, results, train) -> list[list[str]]:
                     f"{gf:,.1f}",
                     f"{gf / mm['gflops']:.2f}",
                 )
+        if sb3:
+            gf = (
+                sb3["env_steps_per_s"]
+                * results["network_flops"]["paper"]["flops_per_env_step"]
+                / 1e9
+            )
+            note(
+                "SB3 PPO, network GFLOP/s (x: of the matmul reference)",
+                f"{gf:,.1f}",
+                f"{gf / mm['gflops']:.2f}",
+            )
     t = results["torcs"]
     per_core = results["ours_per_core"]["agent_steps_per_s"]
     note(f"ours, one process per core, {n} envs each", f"{per_core:,.0f}")
@@ -714,6 +815,9 @@ def main() -> None:
     p.add_argument("--no-brax", action="store_true")
     p.add_argument("--no-matmul", action="store_true")
     p.add_argument("--brax-iterations", type=int, default=6)
+    p.add_argument("--no-sb3", action="store_true")
+    p.add_argument("--sb3-envs", type=int, default=24, help="SB3's envs (the paper's)")
+    p.add_argument("--sb3-iterations", type=int, default=2)
     p.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     p.add_argument(
         "--train-steps",
