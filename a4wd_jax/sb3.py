@@ -6,9 +6,10 @@ the step; ``dones = terminated | truncated``; the finished episode's last observ
 in ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` so
 that PPO bootstraps the time limit). `make_vec_env` wraps :class:`a4wd_jax.gym.
 RacingVectorEnv` (all envs in one compiled call) that way; `make_ppo` builds
-``stable_baselines3.PPO`` with the config's hyperparameters and the same shared-trunk
-network as :class:`a4wd_jax.networks.ActorCritic` (a features extractor of the trunk's
-ReLU layers, an empty policy branch, the value branch's own layers).
+``stable_baselines3.PPO`` with the config's hyperparameters, our learning-rate
+schedule and the same shared-trunk network as :class:`a4wd_jax.networks.ActorCritic`
+(a features extractor of the trunk's ReLU layers, an empty policy branch, the value
+branch's own layers).
 
 Optional: ``pip install torch stable-baselines3`` (on a CPU-only machine take
 PyTorch's CPU build, e.g. ``pip install torch --index-url
@@ -80,8 +81,10 @@ def _vec_env_class():
             self._actions: np.ndarray | None = None
 
         def reset(self):
-            seed = self._seeds[0] if self._seeds else None
-            obs, _ = self.vector.reset(seed=seed)
+            # One JAX key stream for all envs: the first env's seed restarts it
+            # (SB3's per-env seeds are seed + i); reset options are not used.
+            self._actions = None
+            obs, _ = self.vector.reset(seed=self._seeds[0])
             self._reset_seeds()
             self._reset_options()
             return np.array(obs)
@@ -103,13 +106,15 @@ def _vec_env_class():
         def close(self) -> None:
             pass
 
-        def _targets(self, indices) -> list:
-            # One gymnasium vector env stands for every index (its render_mode,
-            # action_names, car and the JAX env as .env).
-            return [self.vector for _ in self._get_indices(indices)]
-
         def get_attr(self, attr_name: str, indices=None) -> list:
-            return [getattr(e, attr_name) for e in self._targets(indices)]
+            # One gymnasium vector env stands for every index (its render_mode,
+            # action_names, car, the JAX env as .env); the spaces are one env's.
+            single = {
+                "observation_space": "single_observation_space",
+                "action_space": "single_action_space",
+            }
+            value = getattr(self.vector, single.get(attr_name, attr_name))
+            return [value for _ in self._get_indices(indices)]
 
         def set_attr(self, attr_name: str, value, indices=None) -> None:
             raise AttributeError(
@@ -118,9 +123,14 @@ def _vec_env_class():
             )
 
         def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list:
-            return [
-                getattr(e, method_name)(*args, **kwargs) for e in self._targets(indices)
-            ]
+            targets = list(self._get_indices(indices))
+            if targets != list(range(self.num_envs)):
+                raise ValueError(
+                    "the racing envs share one compiled env: env_method applies to "
+                    "all of them (indices=None)"
+                )
+            result = getattr(self.vector, method_name)(*args, **kwargs)
+            return [result for _ in targets]
 
         def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
             return [False for _ in self._get_indices(indices)]
@@ -138,7 +148,8 @@ def make_vec_env(
     """An SB3 ``VecEnv`` of ``num_envs`` racing envs (``overrides``: `env.make_env`'s).
 
     ``reward_scale`` multiplies the rewards the learner sees (the ``cpu`` preset's
-    0.1); wrap in SB3's ``VecMonitor`` for episode returns and lengths in its logs.
+    0.1); SB3's ``VecMonitor`` around it logs episode returns in those units. Envs
+    start together (the trainer's ``stagger_steps`` has no counterpart here).
     """
     return _vec_env_class()(
         num_envs, car, track, reward_scale=reward_scale, **overrides
@@ -196,14 +207,10 @@ def policy_kwargs(config: TrainConfig) -> dict[str, Any]:
     }
 
 
-def ppo_kwargs(config: TrainConfig, total_timesteps: int) -> dict[str, Any]:
-    """SB3 ``PPO`` arguments for the config's hyperparameters.
-
-    The learning rate follows :func:`a4wd_jax.ppo.learning_rate` over the config's
-    ``lr_horizon``: SB3 passes the remaining fraction of ``total_timesteps`` (updated
-    after each rollout, as our trainer's schedule assumes), turned back into env steps.
-    Raises ValueError for settings SB3's PPO has no counterpart of.
-    """
+def ppo_kwargs(config: TrainConfig) -> dict[str, Any]:
+    """SB3 ``PPO`` arguments for the config's hyperparameters (the learning rate's
+    schedule: `make_ppo`). Raises ValueError for settings SB3's PPO has no
+    counterpart of."""
     if config.policy_dist != "clipped_gaussian":
         raise ValueError(
             f"policy_dist={config.policy_dist!r}: SB3's PPO is the clipped Gaussian "
@@ -219,12 +226,6 @@ def ppo_kwargs(config: TrainConfig, total_timesteps: int) -> dict[str, Any]:
             f"minibatch_size {config.minibatch_size} does not divide the rollout's "
             f"{config.batch_size} samples"
         )
-
-    def schedule(progress_remaining: float) -> float:
-        done = (1.0 - progress_remaining) * total_timesteps
-        remaining = min(max(1.0 - done / config.lr_horizon, 0.0), 1.0)
-        return config.lr_end + (config.lr_start - config.lr_end) * remaining
-
     return {
         "n_steps": config.rollout_steps,
         "batch_size": config.minibatch_size,
@@ -237,26 +238,51 @@ def ppo_kwargs(config: TrainConfig, total_timesteps: int) -> dict[str, Any]:
         "vf_coef": config.vf_coef,
         "max_grad_norm": config.max_grad_norm,
         "normalize_advantage": config.normalize_advantage,
-        "learning_rate": schedule,
+        "learning_rate": config.lr_start,
         "seed": config.seed,
     }
 
 
-def make_ppo(config: TrainConfig, total_timesteps: int, env=None, **kwargs: Any):
-    """``stable_baselines3.PPO`` on our env with the config's settings and network.
-
-    Adam's eps is the config's ``adam_eps``. ``kwargs`` go to ``PPO`` (e.g.
-    ``verbose=1``, ``device="cpu"``; ``policy_kwargs`` update ours).
-    """
+@functools.cache
+def _ppo_class():
     from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import update_learning_rate
 
+    from a4wd_jax.ppo import learning_rate
+
+    class ConfigPPO(PPO):
+        """SB3's PPO whose learning rate is our trainer's (`a4wd_jax.ppo.
+        learning_rate` of the env steps done), whatever ``learn``'s total: SB3's
+        own schedules see only the remaining fraction of the current ``learn`` call.
+        SB3 sets the rate after collecting a rollout, when ``num_timesteps`` is
+        (k + 1) rollouts for update k, as our trainer's optimizer assumes."""
+
+        def __init__(self, *args, config: TrainConfig, **kwargs):
+            self.a4wd_config = config
+            super().__init__(*args, **kwargs)
+
+        def _update_learning_rate(self, optimizers) -> None:
+            lr = float(learning_rate(self.num_timesteps, self.a4wd_config))
+            self.logger.record("train/learning_rate", lr)
+            for opt in optimizers if isinstance(optimizers, list) else [optimizers]:
+                update_learning_rate(opt, lr)
+
+    return ConfigPPO
+
+
+def make_ppo(config: TrainConfig, env=None, **kwargs: Any):
+    """SB3's ``PPO`` on our env (``env`` or `env_from_config`) with the config's
+    hyperparameters, network, Adam eps and learning-rate schedule.
+
+    ``kwargs`` go to ``PPO`` and override ours (e.g. ``verbose=1``, ``device="cpu"``;
+    ``policy_kwargs`` update ours).
+    """
     pk = policy_kwargs(config)
     pk["optimizer_kwargs"] = {"eps": config.adam_eps}
     pk.update(kwargs.pop("policy_kwargs", {}))
-    return PPO(
+    return _ppo_class()(
         "MlpPolicy",
         env if env is not None else env_from_config(config),
-        policy_kwargs=pk,
-        **ppo_kwargs(config, total_timesteps),
-        **kwargs,
+        config=config,
+        **{**ppo_kwargs(config), "policy_kwargs": pk, **kwargs},
     )

@@ -30,29 +30,19 @@ def test_step_infos_follow_sb3_conventions():
         sb3.step_infos(np.array([False]), np.array([True]), final_obs[:1], lap_time[:1])
 
 
-def test_ppo_kwargs_are_the_configs_and_the_schedule_is_ours():
-    from a4wd_jax.ppo import learning_rate
-
+def test_ppo_kwargs_are_the_configs():
     c = cfg.preset("paper")
-    total = 3_000_000_000
-    kw = sb3.ppo_kwargs(c, total)
+    kw = sb3.ppo_kwargs(c)
     assert (kw["n_steps"], kw["batch_size"], kw["n_epochs"]) == (2048, 512, 10)
     assert (kw["gamma"], kw["gae_lambda"]) == (0.995, 0.95)
     assert (kw["clip_range"], kw["clip_range_vf"], kw["ent_coef"]) == (0.2, 0.2, 0.01)
     assert (kw["vf_coef"], kw["max_grad_norm"]) == (0.5, 0.5)
-    # SB3 passes the remaining fraction of total_timesteps; by hand: at the start
-    # 2.5e-4, half-way through the horizon 1.5e-4, past it 0.5e-4.
-    lr = kw["learning_rate"]
-    assert lr(1.0) == pytest.approx(2.5e-4)
-    assert lr(1.0 - 0.75e9 / total) == pytest.approx(1.5e-4)
-    assert lr(0.2) == pytest.approx(0.5e-4)
-    for done in (49_152, 1e8, 1.2e9):
-        want = float(learning_rate(done, c))
-        assert lr(1.0 - done / total) == pytest.approx(want, rel=1e-6)
+    assert sb3.ppo_kwargs(cfg.preset("cpu"))["clip_range_vf"] is None
+    assert kw["learning_rate"] == 2.5e-4  # the start; the schedule is make_ppo's
     with pytest.raises(ValueError, match="clipped Gaussian"):
-        sb3.ppo_kwargs(cfg.preset("cpu", policy_dist="beta"), total)
+        sb3.ppo_kwargs(cfg.preset("cpu", policy_dist="beta"))
     with pytest.raises(ValueError, match="VecNormalize"):
-        sb3.ppo_kwargs(cfg.preset("cpu", normalize_obs=True), total)
+        sb3.ppo_kwargs(cfg.preset("cpu", normalize_obs=True))
 
 
 def test_vec_env_matches_the_gymnasium_vector_env():
@@ -74,27 +64,41 @@ def test_vec_env_matches_the_gymnasium_vector_env():
         np.testing.assert_array_equal(done, r_term | r_trunc)
         np.testing.assert_array_equal(obs, r_obs)
         assert done.all() == (i == 4)
+        assert obs.flags.writeable and reward.flags.writeable  # SB3 adds V in place
     for k in range(3):
         assert infos[k]["TimeLimit.truncated"] is True
         np.testing.assert_array_equal(
             infos[k]["terminal_observation"], r_info["final_obs"][k]
         )
     assert venv.get_attr("action_names") == [("steer", "pedal")] * 3
+    assert venv.get_attr("observation_space", [1])[0].shape == (28,)
+    with pytest.raises(ValueError, match="all of them"):
+        venv.env_method("reset", indices=[0])
     assert venv.env_is_wrapped(object) == [False] * 3
     with pytest.raises(AttributeError, match="share one compiled env"):
         venv.set_attr("car", "active")
 
 
-def test_sb3_network_is_ours_and_ppo_learns():
+def test_sb3_network_is_ours_and_ppo_learns_at_our_rate():
     pytest.importorskip("stable_baselines3", reason="SB3 is in the bench extra")
     import jax
     import torch
 
     from a4wd_jax import networks
 
-    c = cfg.preset("tiny", time_limit=1.0)
-    model = sb3.make_ppo(c, 2 * c.batch_size, device="cpu")
-    theirs = sum(p.numel() for p in model.policy.parameters())
+    # A schedule that moves within the run (tiny's is flat) and a non-default eps.
+    c = cfg.preset(
+        "tiny",
+        time_limit=1.0,
+        lr_start=1e-3,
+        lr_end=1e-4,
+        lr_horizon=1024.0,
+        adam_eps=1e-7,
+        log_std_init=-0.5,
+    )
+    model = sb3.make_ppo(c, device="cpu")
+    policy = model.policy
+    theirs = sum(p.numel() for p in policy.parameters())
     flax_model = networks.ActorCritic(
         action_size=5, trunk=c.trunk, value_layers=c.value_layers
     )
@@ -103,8 +107,25 @@ def test_sb3_network_is_ours_and_ppo_learns():
     # By hand for the tiny preset (28 -> 32 -> 32 trunk, 5 actions, 32 value):
     by_hand = (28 * 32 + 32) + (32 * 32 + 32) + (32 * 5 + 5) + 5 + (32 * 32 + 32) + 33
     assert theirs == ours == by_hand
-    assert isinstance(model.policy.mlp_extractor.value_net[1], torch.nn.ReLU)
-    opt = model.policy.optimizer
-    assert math.isclose(opt.defaults["eps"], 1e-5)
-    model.learn(2 * c.batch_size)
+    assert len(policy.mlp_extractor.policy_net) == 0
+    assert isinstance(policy.mlp_extractor.value_net[1], torch.nn.ReLU)
+    # Orthogonal weights: every singular value equals the gain (sqrt 2 hidden,
+    # 0.01 policy head, 1 value head), as networks.ActorCritic's.
+    gains = {
+        "trunk": (policy.features_extractor.net[0].weight, math.sqrt(2)),
+        "value layer": (policy.mlp_extractor.value_net[0].weight, math.sqrt(2)),
+        "policy head": (policy.action_net.weight, 0.01),
+        "value head": (policy.value_net.weight, 1.0),
+    }
+    for name, (w, gain) in gains.items():
+        sv = torch.linalg.svdvals(w.detach()).numpy()
+        np.testing.assert_allclose(sv, gain, rtol=1e-4, err_msg=name)
+    np.testing.assert_allclose(policy.log_std.detach().numpy(), -0.5)
+    assert policy.optimizer.param_groups[0]["eps"] == 1e-7
+    # Two learn calls of one rollout each (8 envs x 16 steps = 128 env steps):
+    # update k runs at the rate of (k + 1) rollouts done, by hand
+    # 1e-4 + 9e-4 * (1 - 256 / 1024) = 7.75e-4 for the second.
+    model.learn(c.batch_size)
+    model.learn(c.batch_size, reset_num_timesteps=False)
     assert model.num_timesteps == 2 * c.batch_size
+    assert policy.optimizer.param_groups[0]["lr"] == pytest.approx(7.75e-4)

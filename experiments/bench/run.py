@@ -24,6 +24,12 @@ package versions):
   ``--train-steps`` env steps, compilation, evaluation laps and checkpoints included),
   for this checkout and the baseline;
 * brax's ``ppo.train`` doing the ``paper`` preset's work on the same env;
+* Stable-Baselines3's PPO (where ``torch`` and ``stable_baselines3`` are installed:
+  the ``bench`` extra) training the ``paper`` preset's env with its settings and
+  network through ``a4wd_jax.sb3`` (PyTorch CPU, threads = cores, ``--sb3-envs`` envs,
+  the paper's 24), and our ``paper`` preset's compiled iteration at the same layout;
+  these two, like the training rows, run the policy's actions from the preset's
+  standing starts, not the env rows' protocol;
 * the float32 matmul reference (the best GFLOP/s of square products, n = 512 to
   4096) and each preset's network GFLOP/s in its compiled iteration (env steps/s
   times `network_flops`, an analytic count of the dense layers' FLOPs per env
@@ -249,10 +255,10 @@ def measure_sb3(envs: int, iterations: int) -> dict:
     from a4wd_jax import config as cfg
     from a4wd_jax import sb3
 
-    torch.set_num_threads(os.cpu_count())
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
     config = cfg.preset("paper", num_envs=envs)
     batch = config.batch_size
-    model = sb3.make_ppo(config, batch * (iterations + 1), device="cpu")
+    model = sb3.make_ppo(config, device="cpu")
     update_s = [0.0]
     train = model.train
 
@@ -629,7 +635,12 @@ def sb3_vs_ours(args, train: dict, log: list) -> None:
     n = args.sb3_envs
     spec = {"kind": "sb3_ppo", "envs": n, "iterations": args.sb3_iterations}
     train[("today", "paper", "sb3")] = measure(ROOT, spec, log)
-    spec = {"kind": "train_loop", "preset": "paper", "envs": n, "iterations": 2}
+    spec = {
+        "kind": "train_loop",
+        "preset": "paper",
+        "envs": n,
+        "iterations": args.sb3_iterations,
+    }
     train[("today", "paper", "loop_sb3_layout")] = measure(ROOT, spec, log)
 
 
@@ -705,7 +716,7 @@ def table(args, today, side, results, train) -> list[list[str]]:
         note("brax ppo.train, the paper preset's work, compiled", f"{brax:,.0f}", ratio)
     sb3 = train.get(("today", "paper", "sb3"))
     if sb3:
-        n = sb3["spec"]["envs"]
+        sb3_envs = sb3["spec"]["envs"]
         ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
         same = _rate(
             train.get(("today", "paper", "loop_sb3_layout")), "env_steps_per_s"
@@ -713,7 +724,7 @@ def table(args, today, side, results, train) -> list[list[str]]:
         sps = sb3["env_steps_per_s"]
         note(
             f"SB3 PPO (torch {sb3['torch']}, {sb3['torch_threads']} threads), "
-            f"the paper preset's work, {n} envs (x: ours at {args.at} envs / SB3)",
+            f"the paper preset's work, {sb3_envs} envs (x: ours at {n} envs / SB3)",
             f"{sps:,.0f}",
             f"{ours / sps:.2f}" if ours else "-",
         )
@@ -721,8 +732,8 @@ def table(args, today, side, results, train) -> list[list[str]]:
         note(f"SB3 PPO seconds per iteration: rollout {r:.1f}, update {u:.1f}", "")
         if same:
             note(
-                f"ours, paper preset, {n} envs (SB3's layout), compiled iteration "
-                "(x: / SB3)",
+                f"ours, paper preset, {sb3_envs} envs (SB3's layout), compiled "
+                "iteration (x: / SB3)",
                 f"{same:,.0f}",
                 f"{same / sps:.2f}",
             )
