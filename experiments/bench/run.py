@@ -364,7 +364,8 @@ def versions() -> dict:
     from importlib import metadata
 
     out = {"python": platform.python_version()}
-    for name in ("jax", "jaxlib", "flax", "optax", "brax", "numpy"):
+    names = ("jax", "jaxlib", "flax", "optax", "brax", "numpy")
+    for name in names + ("torch", "stable-baselines3"):
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -797,7 +798,9 @@ def markdown(results: dict) -> str:
         f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}; load average "
         f"(1, 5, 15 min) {m['load_at_start']} at the start, {m['load_at_end']} at "
         "the end (each measurement's own is in RESULTS.json).",
-        "Packages: " + ", ".join(f"{k} {val}" for k, val in v.items()) + ".",
+        "Packages: "
+        + ", ".join(f"{k} {val or 'not installed'}" for k, val in v.items())
+        + ".",
         f"Protocol: {results['protocol']}.",
         "",
     ]
