@@ -98,6 +98,19 @@ class TrainConfig:
     def num_minibatches(self) -> int:
         return self.batch_size // self.minibatch_size
 
+    @property
+    def env_options(self) -> dict:
+        """The keyword arguments of ``env.make_env`` this config sets: the one
+        place that maps a training config to its env (the trainer's and SB3's)."""
+        return {
+            "car": self.car,
+            "track": self.track,
+            "skid_factor": self.skid_factor,
+            "start": self.start,
+            "finish_distance": self.finish_distance,
+            "time_limit": self.time_limit,
+        }
+
     def check_types(self) -> TrainConfig:
         """Raise ValueError naming the first field whose value has the wrong type."""
         for field in dataclasses.fields(self):

@@ -159,14 +159,7 @@ def make_vec_env(
 def env_from_config(config: TrainConfig):
     """`make_vec_env` with a training config's env settings and env count."""
     return make_vec_env(
-        config.num_envs,
-        car=config.car,
-        track=config.track,
-        reward_scale=config.reward_scale,
-        skid_factor=config.skid_factor,
-        start=config.start,
-        finish_distance=config.finish_distance,
-        time_limit=config.time_limit,
+        config.num_envs, reward_scale=config.reward_scale, **config.env_options
     )
 
 

@@ -65,14 +65,7 @@ def build_env(config: TrainConfig):
     """The single env (for evaluation) and the batched auto-resetting one."""
     from a4wd_jax.env import make_env
 
-    env = make_env(
-        car=config.car,
-        track=config.track,
-        skid_factor=config.skid_factor,
-        start=config.start,
-        finish_distance=config.finish_distance,
-        time_limit=config.time_limit,
-    )
+    env = make_env(**config.env_options)
     return env, wrappers.wrap(env, config.num_envs)
 
 

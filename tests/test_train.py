@@ -156,3 +156,32 @@ def test_two_devices_match_one(oval, tmp_path):
 
 # The command line, the run directory, malformed inputs and crashes:
 # tests/test_robustness.py.
+
+
+def test_build_env_passes_every_env_setting_of_the_config():
+    """``TrainConfig.env_options`` carries every field the config shares with
+    ``EnvConfig`` (so a new one cannot be forgotten) and `build_env` applies them."""
+    import dataclasses
+
+    from a4wd_jax.env import EnvConfig
+
+    shared = {f.name for f in dataclasses.fields(cfg.TrainConfig)} & {
+        f.name for f in dataclasses.fields(EnvConfig)
+    }
+    config = cfg.preset(
+        "cpu",
+        car="passive",
+        skid_factor=0.3,
+        start="random",
+        finish_distance=1234.0,
+        time_limit=56.0,
+        num_envs=4,
+    )
+    assert set(config.env_options) == shared | {"track"}
+    env, batched = train.build_env(config)
+    assert env.config.car == "passive"
+    assert env.config.skid_factor == 0.3
+    assert env.config.start == "random"
+    assert env.config.finish_distance == 1234.0
+    assert env.config.time_limit == 56.0
+    assert env.track.name == trk.load(config.track).name
