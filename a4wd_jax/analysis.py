@@ -531,6 +531,102 @@ def wheel_usage_row(usage: dict) -> dict:
     return row
 
 
+# ------------------------------------------------------------------------------------
+# The study's findings, measured on one lap
+
+FINDING_KEYS = (
+    "braking_g",
+    "turn_in_g",
+    "entry_g",
+    "mid_corner_steer_deg",
+    "mid_corner_net_inside",
+    "mid_corner_net_outside",
+    "inside_rear_braking",
+    "corner_drive_inside",
+    "corner_drive_outside",
+    "medium_brake_rear_share",
+)
+
+
+def side_wheels(labels: dict, turns) -> dict:
+    """Each sample's inside and outside wheels by its turn's direction.
+
+    Returns:
+      ``inside_front``, ``inside_rear``, ``outside_front``, ``outside_rear``: [T] int
+      wheel indices (FL 0, FR 1, RL 2, RR 3); samples outside every turn get the
+      left-turn assignment and are masked by the callers (``labels["phase"] >= 0``
+      implies a turn).
+    """
+    turn = np.asarray(labels["turn"])
+    right = np.array([t.direction == "right" for t in turns] + [False])
+    inside_front = right[turn].astype(int)  # turn -1 reads the trailing False
+    return {
+        "inside_front": inside_front,
+        "inside_rear": inside_front + 2,
+        "outside_front": 1 - inside_front,
+        "outside_rear": 3 - inside_front,
+    }
+
+
+def _pair_mean(values: np.ndarray, a: np.ndarray, b: np.ndarray, sel: np.ndarray):
+    """Mean over samples ``sel`` of the mean of wheels ``a`` and ``b`` [per wheel]."""
+    rows = np.arange(values.shape[0])
+    pair = 0.5 * (values[rows, a] + values[rows, b])
+    return _mean(pair[sel])
+
+
+def finding_metrics(telemetry: dict, turns, length: float, labels=None) -> dict:
+    """The numbers behind the study's findings (2)-(4), from one lap.
+
+    * (2) combined g [g] in the braking zones: ``braking_g`` and ``turn_in_g`` (the
+      phases' means), ``entry_g`` (both phases' samples pooled);
+    * (3) ``mid_corner_steer_deg``: mean road-wheel ``|steer|`` [deg] over the
+      mid-corner samples; ``mid_corner_net_inside`` / ``_outside``: mean net torque
+      (drive - brake) [N m per wheel] of the inside / outside wheels there;
+      ``inside_rear_braking``: share of the turn-in and mid-corner samples in which
+      the inside rear wheel brakes (brake torque > :data:`TORQUE_ON`);
+    * (4) ``corner_drive_inside`` / ``_outside``: mean driving torque (the net torque
+      where positive, else 0) [N m per wheel] of the inside / outside wheels over all
+      corner-phase samples; ``medium_brake_rear_share``: the rear wheels' share of
+      the brake torque in the braking zones (braking and turn-in) of the medium
+      corners (group ``medium``).
+
+    NaN where a lap has no sample of the kind.
+    """
+    labels = label_phases(telemetry, turns, length) if labels is None else labels
+    phase = np.asarray(labels["phase"])
+    c = combined_g(telemetry)
+    steer = np.degrees(np.abs(np.asarray(telemetry["steer"], np.float64)))
+    net = net_torque(telemetry)
+    brake = np.asarray(telemetry["brake_torque"], np.float64)
+    side = side_wheels(labels, turns)
+    inside = (side["inside_front"], side["inside_rear"])
+    outside = (side["outside_front"], side["outside_rear"])
+    mid, entry, corner = phase == 2, (phase == 0) | (phase == 1), phase >= 0
+    drive = net.clip(min=0.0)
+    rows = np.arange(phase.size)
+    inside_rear_brakes = brake[rows, side["inside_rear"]] > TORQUE_ON
+    medium = [i for i, t in enumerate(turns) if t.group == "medium"]
+    zone = entry & np.isin(labels["turn"], medium)
+    brake_sum = brake[zone].sum(axis=0)
+    return {
+        "braking_g": _mean(c[phase == 0]),
+        "turn_in_g": _mean(c[phase == 1]),
+        "entry_g": _mean(c[entry]),
+        "mid_corner_steer_deg": _mean(steer[mid]),
+        "mid_corner_net_inside": _pair_mean(net, *inside, mid),
+        "mid_corner_net_outside": _pair_mean(net, *outside, mid),
+        "inside_rear_braking": _mean(
+            inside_rear_brakes[(phase == 1) | mid].astype(float)
+        ),
+        "corner_drive_inside": _pair_mean(drive, *inside, corner),
+        "corner_drive_outside": _pair_mean(drive, *outside, corner),
+        "medium_brake_rear_share": float(brake_sum[2:].sum() / brake_sum.sum())
+        if brake_sum.sum() > 0.0
+        else float("nan"),
+    }
+
+
 def lap_summary(telemetry: dict) -> dict:
     """Lap time [s] (NaN if not finished), distance [m], top speed, peak combined g."""
     lap = np.asarray(telemetry["lap_time"], np.float64)
@@ -565,6 +661,7 @@ def analyse(telemetry: dict, turns, length: float, bins: int = 36) -> dict:
         "turns": turn_stats(telemetry, turns, labels),
         "groups": group_stats(telemetry, turns, labels),
         "wheels": wheel_usage(telemetry, labels),
+        "findings": finding_metrics(telemetry, turns, length, labels),
     }
 
 

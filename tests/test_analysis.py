@@ -242,3 +242,42 @@ def test_wheel_usage_by_hand():
     row = an.wheel_usage_row(u)
     assert tuple(row) == an.WHEEL_USAGE_KEYS
     assert row["yaw_moment_mid_corner"] == pytest.approx(284.0)
+
+
+def test_finding_metrics_by_hand_and_mirrored():
+    tel = _corner_telemetry()
+    s = tel["s"]
+    turn_in = (s >= 280) & (s < 300)
+    tel["ay"] = np.where(turn_in, -1.2 * G, tel["ay"])  # turn-in: sqrt(0.6^2+1.2^2) g
+    medium = an.Turn("T1", "test", 300.0, 350.0, 400.0, "right", "medium")
+    f = an.finding_metrics(tel, (medium,), 1000.0)
+    assert tuple(f) == an.FINDING_KEYS
+    c_turn_in = np.hypot(0.6, 1.2)
+    assert f["braking_g"] == pytest.approx(1.0)
+    assert f["turn_in_g"] == pytest.approx(c_turn_in)
+    assert f["entry_g"] == pytest.approx((130 * 1.0 + 20 * c_turn_in) / 150)
+    assert f["mid_corner_steer_deg"] == pytest.approx(np.degrees(0.05))
+    # Mid-corner (300-400 m): the outside wheels (FL, RL) drive 300, the inside 100.
+    assert f["mid_corner_net_inside"] == pytest.approx(100.0)
+    assert f["mid_corner_net_outside"] == pytest.approx(300.0)
+    # The inside rear (RR) brakes in the 20 turn-in samples, of 20 + 101.
+    assert f["inside_rear_braking"] == pytest.approx(20 / 121)
+    # All 311 window samples are in some phase; drive only after the braking zone.
+    assert f["corner_drive_outside"] == pytest.approx(300.0 * 161 / 311)
+    assert f["corner_drive_inside"] == pytest.approx(100.0 * 161 / 311)
+    assert f["medium_brake_rear_share"] == pytest.approx(1200.0 / 1600.0)
+    # Not a medium corner: no medium braking zone.
+    other = an.finding_metrics(tel, (TURN,), 1000.0)
+    assert np.isnan(other["medium_brake_rear_share"])
+
+    # The mirror image (a left turn, wheels swapped left for right) reads the same.
+    swap = [1, 0, 3, 2]
+    mirror = dict(tel, ay=-tel["ay"], steer=-tel["steer"])
+    mirror["drive_torque"] = tel["drive_torque"][:, swap]
+    mirror["brake_torque"] = tel["brake_torque"][:, swap]
+    left = an.Turn("T1", "test", 300.0, 350.0, 400.0, "left", "medium")
+    g = an.finding_metrics(mirror, (left,), 1000.0)
+    for k in an.FINDING_KEYS:
+        assert g[k] == pytest.approx(f[k]), k
+    tel["fx"] = np.zeros_like(tel["drive_torque"])  # analyse reads the yaw moment too
+    assert an.analyse(tel, (medium,), 1000.0)["findings"] == f
