@@ -677,6 +677,50 @@ def phase_gain(a: dict, b: dict) -> dict:
     return out
 
 
+def seed_band(curves) -> dict:
+    """Median and range over seeds of one quantity against env steps.
+
+    Args:
+      curves: one ``(steps, values)`` pair of 1-d arrays per seed (e.g. each run's
+        deterministic evaluation laps); ``values`` may hold ``inf`` (a lap that did
+        not finish counts as infinitely slow) or NaN (no value: left out).
+
+    Returns:
+      ``steps``: the sorted union of the seeds' steps; at each, over the seeds that
+      have a value there: ``median`` (``inf`` when at least half are ``inf``),
+      ``low`` / ``high`` the smallest / largest finite value (NaN if none), ``n`` the
+      number of seeds.
+    """
+    tables = [
+        dict(
+            zip(
+                np.asarray(st, float).tolist(),
+                np.asarray(v, float).tolist(),
+                strict=True,
+            )
+        )
+        for st, v in curves
+    ]
+    steps = np.array(sorted(set().union(*tables))) if tables else np.zeros(0)
+    med, low, high, n = [], [], [], []
+    for step in steps.tolist():
+        vals = np.array(
+            [t[step] for t in tables if step in t and not np.isnan(t[step])]
+        )
+        fin = vals[np.isfinite(vals)]
+        n.append(vals.size)
+        med.append(float(np.median(vals)) if vals.size else np.nan)
+        low.append(float(fin.min()) if fin.size else np.nan)
+        high.append(float(fin.max()) if fin.size else np.nan)
+    return {
+        "steps": steps,
+        "median": np.asarray(med),
+        "low": np.asarray(low),
+        "high": np.asarray(high),
+        "n": np.asarray(n, int),
+    }
+
+
 def json_safe(obj):
     """``obj`` with NaN/inf floats as None and numpy scalars/arrays as Python values."""
     if isinstance(obj, dict):

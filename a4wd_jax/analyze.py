@@ -476,6 +476,40 @@ def fig_learning(sources, path: Path) -> Path:
     return _save(fig, path)
 
 
+def fig_seed_curves(bands: dict, path: Path) -> Path:
+    """Deterministic lap time and distance against env steps, per car the median
+    over seeds (line) and their range (band); ``bands``: car -> ``{"lap_time":
+    seed_band, "distance": seed_band}`` (:func:`a4wd_jax.analysis.seed_band`), with
+    optionally ``"lap_points"``: each seed's ``(steps, lap times)``, drawn as dots."""
+    fig, (ax_t, ax_d) = plt.subplots(2, 1, figsize=(10, 7.5), sharex=True)
+    for i, (car, b) in enumerate(bands.items()):
+        color = RUN_COLORS[i % len(RUN_COLORS)]
+        for ax, key in ((ax_t, "lap_time"), (ax_d, "distance")):
+            band = b[key]
+            med = np.where(np.isfinite(band["median"]), band["median"], np.nan)
+            n = int(band["n"].max()) if band["n"].size else 0
+            ax.plot(band["steps"], med, color=color, lw=1.6, label=f"{car} ({n} seeds)")
+            ax.fill_between(
+                band["steps"], band["low"], band["high"], color=color, alpha=0.18, lw=0
+            )
+        for steps, laps in b.get("lap_points", ()):  # each seed's finished laps
+            laps = np.asarray(laps, float)
+            ok = np.isfinite(laps)
+            ax_t.plot(np.asarray(steps)[ok], laps[ok], ".", color=color, ms=4)
+    ax_t.set_ylabel("deterministic lap time [s]")
+    ax_t.set_title(
+        "median over seeds (line; a lap not finished counts as infinitely slow), "
+        "range of the finished (band), each seed's finished laps (dots)",
+        fontsize=9,
+    )
+    ax_d.set_ylabel("deterministic lap distance [m]")
+    ax_d.set_xlabel("env steps")
+    for ax in (ax_t, ax_d):
+        ax.grid(True, lw=0.3, alpha=0.6)
+        ax.legend(fontsize=8, loc="best")
+    return _save(fig, path)
+
+
 # ------------------------------------------------------------------------------------
 # Driver
 

@@ -31,8 +31,10 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import hashlib
 import json
 import math
+import os
 import shutil
 import statistics
 import sys
@@ -48,6 +50,7 @@ KEEP = (
     "evals/summary.jsonl",
     "best_policy.msgpack",
     "policy.msgpack",
+    "chunks.jsonl",
 )
 DISTS = ("clipped_gaussian", "tanh_gaussian", "beta")
 
@@ -188,6 +191,8 @@ def train_run(run: Run, deadline: float) -> bool:
             export(run, complete=True)
             return True
     trainer = train.Trainer(config)
+    chunk = {"start_utc": _utc(), "env_steps_from": steps_done(run_dir), **machine()}
+    chunk["load_start"] = chunk.pop("load")
     remaining = deadline - time.time()
     if remaining <= 0:
         return False
@@ -207,8 +212,38 @@ def train_run(run: Run, deadline: float) -> bool:
         trainer=trainer,
     )
     complete = steps_done(run_dir) >= config.total_steps
+    chunk.update(
+        end_utc=_utc(), env_steps_to=steps_done(run_dir), load_end=os.getloadavg()
+    )
+    with open(run_dir / "chunks.jsonl", "a") as f:
+        f.write(json.dumps(chunk) + "\n")
     export(run, complete=complete)
     return complete
+
+
+def _utc() -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+
+
+def machine() -> dict:
+    """Where a chunk of training ran: CPU model, the cores this process may use, the
+    load average (1, 5, 15 min) and the XLA flags (one XLA thread per process when
+    two runs share the cores)."""
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": len(os.sched_getaffinity(0)),
+        "cpu_count": os.cpu_count(),
+        "load": os.getloadavg(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
 
 
 def _rate(run_dir: Path) -> float | None:
@@ -287,6 +322,7 @@ def run_summary(run_dir: Path) -> dict:
         "seed": config["seed"],
         "policy_dist": config.get("policy_dist", "unclipped_gaussian"),
         "normalize_obs": config.get("normalize_obs", False),
+        "skid_factor": config.get("skid_factor", 0.0),
         "env_steps": steps,
         "budget": config["total_steps"],
         "best_lap": best["lap_time"] if best else math.nan,
@@ -392,18 +428,440 @@ def summarize_select() -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------
+# The campaign's summary: runs, per-car medians, the findings and the targets
+
+CAMPAIGN_SEEDS = (0, 1, 2)
+FIGURE = REPO / "docs" / "results" / "campaign_learning_curves.png"
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def policy_lap(export_dir: Path, which: str) -> dict | None:
+    """The deterministic lap of a run's exported ``best`` or ``latest`` policy.
+
+    Evaluated once by `a4wd_jax.evaluate` into ``evaluation/<which>/`` (``lap_0.npz``,
+    ``summary.json``) and read from there while the policy file is unchanged (its
+    SHA-256 is in the summary); None when the run has no such policy.
+    """
+    from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
+
+    policy = export_dir / (BEST_POLICY if which == "best" else LATEST_POLICY)
+    if not policy.exists():
+        return None
+    out, digest = export_dir / "evaluation" / which, _sha256(policy)
+    cached = out / "summary.json"
+    if cached.exists():
+        summary = json.loads(cached.read_text())
+        if summary.get("policy_sha256") == digest:
+            return summary
+    from a4wd_jax.evaluate import evaluate
+
+    summary = evaluate(export_dir, checkpoint=which, out=out)
+    where = export_dir.resolve()
+    if where.is_relative_to(REPO):  # committed summaries name no machine's paths
+        where = where.relative_to(REPO)
+    summary.update(run_dir=str(where), policy_sha256=digest)
+    cached.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def lap_analysis(export_dir: Path, which: str = "best") -> dict | None:
+    """`a4wd_jax.analysis.analyse` of a policy's lap (None if it did not finish)."""
+    from a4wd_jax import analysis as an
+    from a4wd_jax import track as trk
+
+    summary = policy_lap(export_dir, which)
+    if summary is None or not summary["laps"][0]["finished"]:
+        return None
+    tel, _ = an.load_telemetry(export_dir / "evaluation" / which / "lap_0.npz")
+    track = trk.to_numpy(trk.load(summary["track"]))
+    length = float(track["length"])
+    turns = an.turns_for(summary["track"], track["curvature"], length)
+    return an.analyse(tel, turns, length)
+
+
+def chunk_machines(export_dir: Path) -> str:
+    """'AMD EPYC x2, load 1.9-2.6': the CPUs and load averages of a run's chunks."""
+    path = export_dir / "chunks.jsonl"
+    if not path.exists():
+        return "-"
+    chunks = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    cpus = sorted({f"{c['cpu']} x{c['cores']}" for c in chunks})
+    loads = [c[k][0] for c in chunks for k in ("load_start", "load_end") if k in c]
+    return f"{', '.join(cpus)}, load {min(loads):.1f}-{max(loads):.1f}"
+
+
+def _median_range(values, spec=".2f") -> str:
+    """'87.1 [86.7, 88.0] (3)' over the finite values; '-' if none."""
+    fin = [v for v in values if v is not None and math.isfinite(v)]
+    if not fin:
+        return "-"
+    return (
+        f"{format(statistics.median(fin), spec)} [{format(min(fin), spec)}, "
+        f"{format(max(fin), spec)}] ({len(fin)})"
+    )
+
+
+def campaign_runs_table(runs: list[dict]) -> list[str]:
+    lines = [
+        "| car | seed | skid | env steps | wall [min] | best det. lap [s] | at step | "
+        "best policy's lap now [s] | final det. lap [s] | max det. distance [m] | "
+        "first sampled lap at | first det. lap at | machine |",
+        "|" + " --- |" * 13,
+    ]
+    for r in runs:
+        now = r["best_now"]
+        lines.append(
+            f"| {r['car']} | {r['seed']} | {r['skid_factor']:g} | "
+            f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
+            f"{_fmt(r['wall_minutes'], '.0f')} | {_fmt(r['best_lap'])} | "
+            f"{_millions(r['best_lap_steps'])} | "
+            f"{_fmt(now['lap_time']) if now and now['finished'] else '-'} | "
+            f"{_fmt(r['final_lap'])} | {_fmt(r['max_distance'], '.0f')} | "
+            f"{_at(r['first_sampled_steps'], r['first_sampled_minutes'])} | "
+            f"{_at(r['first_det_steps'], r['first_det_minutes'])} | {r['machine']} |"
+        )
+    return lines
+
+
+def campaign_car_table(by_car: dict[str, list[dict]]) -> list[str]:
+    """Per car over seeds 0-2 (skid 0): median [min, max] (count of finite values)."""
+    lines = [
+        "| car | complete runs | best det. lap [s] | final det. lap [s] | "
+        "first det. lap [M steps] | first sampled lap [M steps] |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for car, rs in by_car.items():
+
+        def millions(key, rs=rs):
+            return [r[key] / 1e6 if r[key] is not None else None for r in rs]
+
+        complete = sum(r["env_steps"] >= r["budget"] for r in rs)
+        lines.append(
+            f"| {car} | {complete} of {len(rs)} | "
+            f"{_median_range([r['best_lap'] for r in rs])} | "
+            f"{_median_range([r['final_lap'] for r in rs])} | "
+            f"{_median_range(millions('first_det_steps'), '.1f')} | "
+            f"{_median_range(millions('first_sampled_steps'), '.1f')} |"
+        )
+    return lines
+
+
+def _car_median(laps: list[dict], path: tuple) -> float:
+    """Median over a car's analysed laps of one number (a key path into analyse's
+    output); NaN when none has it."""
+    vals = []
+    for lap in laps:
+        v = lap
+        for k in path:
+            v = v.get(k) if isinstance(v, dict) else None
+        if v is not None and math.isfinite(v):
+            vals.append(v)
+    return statistics.median(vals) if vals else math.nan
+
+
+FINDING_ROWS = (
+    ("lap time [s]", ("lap", "lap_time"), ".2f"),
+    ("combined g, braking [g]", ("findings", "braking_g"), ".3f"),
+    ("combined g, turn-in [g]", ("findings", "turn_in_g"), ".3f"),
+    ("combined g, braking + turn-in [g]", ("findings", "entry_g"), ".3f"),
+    ("combined g, mid-corner [g]", ("phases", "mid_corner", "mean"), ".3f"),
+    ("combined g, exit [g]", ("phases", "exit", "mean"), ".3f"),
+    ("mid-corner road-wheel steer [deg]", ("findings", "mid_corner_steer_deg"), ".2f"),
+    (
+        "mid-corner net torque, inside [N m]",
+        ("findings", "mid_corner_net_inside"),
+        ".0f",
+    ),
+    (
+        "mid-corner net torque, outside [N m]",
+        ("findings", "mid_corner_net_outside"),
+        ".0f",
+    ),
+    (
+        "inside rear brakes (turn-in, mid) [share]",
+        ("findings", "inside_rear_braking"),
+        ".3f",
+    ),
+    ("corner drive torque, inside [N m]", ("findings", "corner_drive_inside"), ".0f"),
+    ("corner drive torque, outside [N m]", ("findings", "corner_drive_outside"), ".0f"),
+    (
+        "medium corners, rear share of brake torque",
+        ("findings", "medium_brake_rear_share"),
+        ".3f",
+    ),
+    (
+        "hard braking with all four wheels [share]",
+        ("wheels", "four_wheel_braking"),
+        ".3f",
+    ),
+    ("deceleration p95 in braking zones [g]", ("wheels", "decel_p95"), ".3f"),
+    (
+        "wheels driving and braking at once [share]",
+        ("wheels", "drive_and_brake"),
+        ".3f",
+    ),
+    (
+        "corr(direct yaw moment, a_y), corners",
+        ("wheels", "yaw_moment", "corr_total"),
+        ".3f",
+    ),
+    (
+        "corr(direct yaw moment, a_y), front",
+        ("wheels", "yaw_moment", "corr_front"),
+        ".3f",
+    ),
+    (
+        "corr(direct yaw moment, a_y), rear",
+        ("wheels", "yaw_moment", "corr_rear"),
+        ".3f",
+    ),
+) + tuple(
+    (
+        f"direct yaw moment, {p.replace('_', '-')} [N m] (mean a_y [g])",
+        ("wheels", "yaw_moment", "phases", p, "moment_mean"),
+        ".0f",
+    )
+    for p in ("braking", "turn_in", "mid_corner", "exit")
+)
+
+
+def findings_table(laps: dict[str, list[dict]]) -> list[str]:
+    """Per car the median over its seeds' best-policy laps of each finding's number."""
+    cars = list(laps)
+    lines = [
+        "| quantity (median over the seeds' best laps) | "
+        + " | ".join(f"{c} ({len(laps[c])} laps)" for c in cars)
+        + " |",
+        "| --- |" + " ---: |" * len(cars),
+    ]
+    for label, path, spec in FINDING_ROWS:
+        cells = []
+        for c in cars:
+            v = _fmt(_car_median(laps[c], path), spec)
+            if path[-1] == "moment_mean":
+                ay = _car_median(laps[c], (*path[:-1], "ay_mean"))
+                v += f" ({_fmt(ay, '.2f')})"
+            cells.append(v)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _lap_or_inf(r: dict) -> float:
+    return r["best_lap"] if math.isfinite(r["best_lap"]) else math.inf
+
+
+def _verdict(ok: bool | None) -> str:
+    return {True: "**confirmed**", False: "**not confirmed**"}.get(
+        ok, "**not measurable yet**"
+    )
+
+
+def findings_lines(by_car: dict, laps: dict) -> list[str]:
+    """The study's findings (1)-(5), each with our number and a verdict."""
+    act, pas = by_car.get("active", []), by_car.get("passive", [])
+    la, lp = laps.get("active", []), laps.get("passive", [])
+
+    def med(car_laps, *path):
+        return _car_median(car_laps, path)
+
+    def known(*xs):
+        return all(math.isfinite(x) for x in xs)
+
+    out = []
+    ta = statistics.median([_lap_or_inf(r) for r in act]) if act else math.nan
+    tp = statistics.median([_lap_or_inf(r) for r in pas]) if pas else math.nan
+    ok1 = None if not (act and pas) or ta == tp == math.inf else ta < tp
+    out.append(
+        f"1. Active faster than passive (median best deterministic lap over the seeds, "
+        f"a run without one infinitely slow): active {_fmt(ta)} s, passive "
+        f"{_fmt(tp)} s: {_verdict(ok1)}."
+    )
+    ea, ep = med(la, "findings", "entry_g"), med(lp, "findings", "entry_g")
+    gain = 100.0 * (ea / ep - 1.0) if known(ea, ep) else math.nan
+    ok2 = None if not known(gain) else gain >= 12.5
+    out.append(
+        "2. About 25 % more combined g in braking and turn-in: active "
+        f"{_fmt(ea, '.3f')} g, passive {_fmt(ep, '.3f')} g, gain "
+        f"{_fmt(gain, '+.1f')} % (confirmed if at least half the study's 25 %): "
+        f"{_verdict(ok2)}."
+    )
+    sa, sp = (
+        med(la, "findings", "mid_corner_steer_deg"),
+        med(lp, "findings", "mid_corner_steer_deg"),
+    )
+    ni, no = (
+        med(la, "findings", "mid_corner_net_inside"),
+        med(la, "findings", "mid_corner_net_outside"),
+    )
+    ra, rp = (
+        med(la, "findings", "inside_rear_braking"),
+        med(lp, "findings", "inside_rear_braking"),
+    )
+    ok3 = None if not known(sa, sp, ni, no, ra, rp) else sa < sp and ni < no and ra > rp
+    out.append(
+        f"3. Less mid-corner steering, inside wheels' torque cut, inside-rear braking: "
+        f"steer active {_fmt(sa)} deg against passive {_fmt(sp)} deg; active "
+        f"mid-corner net torque inside {_fmt(ni, '.0f')} N m against outside "
+        f"{_fmt(no, '.0f')} N m; inside rear braking in {_fmt(ra, '.3f')} of the "
+        f"turn-in and mid-corner samples (passive {_fmt(rp, '.3f')}): {_verdict(ok3)}."
+    )
+    di, do = (
+        med(la, "findings", "corner_drive_inside"),
+        med(la, "findings", "corner_drive_outside"),
+    )
+    ba, bp = (
+        med(la, "findings", "medium_brake_rear_share"),
+        med(lp, "findings", "medium_brake_rear_share"),
+    )
+    ok4 = None if not known(di, do, ba, bp) else do > di and ba > 0.5 and ba > bp
+    out.append(
+        f"4. Outside wheels above inside wheels in torque, rear-biased braking in the "
+        f"medium corners: active corner drive torque outside {_fmt(do, '.0f')} N m "
+        f"against inside {_fmt(di, '.0f')} N m; rear share of the brake torque in "
+        f"the medium corners' braking zones active {_fmt(ba, '.3f')}, passive "
+        f"{_fmt(bp, '.3f')} (its fixed brake split): {_verdict(ok4)}."
+    )
+    parts, ok5 = [], []
+    for car, rs in by_car.items():
+        fs = [r["first_sampled_steps"] for r in rs if r["first_sampled_steps"]]
+        fd = [r["first_det_steps"] for r in rs if r["first_det_steps"]]
+        if fs and fd:
+            a, b = statistics.median(fs) / 1e6, statistics.median(fd) / 1e6
+            parts.append(f"{car} {a:.1f} M against {b:.1f} M")
+            ok5.append(a < b)
+    out.append(
+        "5. Sampled laps long before deterministic laps (median env steps of the first "
+        f"of each): {'; '.join(parts) or 'no car has both yet'}: "
+        f"{_verdict(all(ok5) if ok5 else None)}."
+    )
+    return out
+
+
+def _finished(lap: dict | None) -> bool:
+    return bool(lap and lap["finished"])
+
+
+def targets_lines(by_car: dict, laps: dict) -> list[str]:
+    """The study issue's targets, measured."""
+    la, lp = laps.get("active", []), laps.get("passive", [])
+    four = _car_median(la, ("wheels", "four_wheel_braking"))
+    da, dp = (_car_median(x, ("wheels", "decel_p95")) for x in (la, lp))
+    corr = _car_median(la, ("wheels", "yaw_moment", "corr_total"))
+    lapped = [
+        f"{r['car']} s{r['seed']}: {'yes' if _finished(r['best_now']) else 'no'}"
+        for rs in by_car.values()
+        for r in rs
+    ]
+    return [
+        f"- Active car's hard braking (a_x < -1 g) with all four wheels: "
+        f"{_fmt(four, '.3f')} (target >= 0.8); 95th-percentile deceleration in the "
+        f"braking zones active {_fmt(da, '.3f')} g, passive {_fmt(dp, '.3f')} g "
+        "(target: active >= passive).",
+        f"- Direct yaw moment of the active car's wheel forces against a_y over the "
+        f"corner phases: correlation {_fmt(corr, '+.3f')} (target |r| >= 0.5; per "
+        "phase in the table above).",
+        "- Every seed's best policy laps now (re-evaluated from the committed file): "
+        + ("; ".join(lapped) or "no run yet")
+        + ".",
+    ]
+
+
+def seed_bands(dirs_by_car: dict) -> dict:
+    """Per car, `analysis.seed_band` of the deterministic evaluations' lap time
+    (inf when not finished) and distance against env steps."""
+    from a4wd_jax import analysis as an
+
+    bands = {}
+    for car, dirs in dirs_by_car.items():
+        laps, dist = [], []
+        for d in dirs:
+            ev = _evals(d)
+            steps = [e["env_steps"] for e in ev]
+            laps.append(
+                (steps, [e["lap_time"] if e.get("finished") else math.inf for e in ev])
+            )
+            dist.append((steps, [e["distance"] for e in ev]))
+        bands[car] = {
+            "lap_time": an.seed_band(laps),
+            "distance": an.seed_band(dist),
+            "lap_points": laps,
+        }
+    return bands
+
+
+def summarize_campaign(figure: Path | None = FIGURE) -> str:
+    """The campaign's section of RESULTS.md (evaluating uncached policies first)."""
+    from a4wd_jax.cars import KINDS
+
+    base = RESULTS / "campaign"
+    dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
+    if not dirs:
+        return "No campaign run is committed yet."
+    runs = []
+    for d in dirs:
+        r = run_summary(d)
+        best = policy_lap(d, "best")
+        r.update(dir=d, machine=chunk_machines(d), best_now=best and best["laps"][0])
+        runs.append(r)
+    runs.sort(key=lambda r: (KINDS.index(r["car"]), r["skid_factor"], r["seed"]))
+    main = [r for r in runs if r["skid_factor"] == 0 and r["seed"] in CAMPAIGN_SEEDS]
+    by_car = {c: [r for r in main if r["car"] == c] for c in KINDS}
+    by_car = {c: rs for c, rs in by_car.items() if rs}
+    laps = {
+        c: [x for r in rs if (x := lap_analysis(r["dir"]))] for c, rs in by_car.items()
+    }
+    lines = [
+        "### Runs",
+        "",
+        *campaign_runs_table(runs),
+        "",
+        "### Per car (seeds 0-2, skid factor 0): median [min, max] (runs with a value)",
+        "",
+        *campaign_car_table(by_car),
+        "",
+        "### The study's findings, measured",
+        "",
+        *findings_table(laps),
+        "",
+        *findings_lines(by_car, laps),
+        "",
+        "### Targets",
+        "",
+        *targets_lines(by_car, laps),
+    ]
+    if figure is not None:
+        from a4wd_jax.analyze import fig_seed_curves
+
+        bands = seed_bands({c: [r["dir"] for r in rs] for c, rs in by_car.items()})
+        fig_seed_curves(bands, figure)
+        lines += [
+            "",
+            f"![learning curves]({os.path.relpath(figure, REPO / 'experiments')})",
+        ]
+    return "\n".join(lines)
+
+
 BEGIN, END = "<!-- select:begin -->", "<!-- select:end -->"
 
 
-def write_results(table: str) -> None:
-    """Replace the selection tables of RESULTS.md (between its two markers)."""
+CAMPAIGN_BEGIN, CAMPAIGN_END = "<!-- campaign:begin -->", "<!-- campaign:end -->"
+
+
+def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
+    """Replace a generated part of RESULTS.md (between its two markers)."""
     path = REPO / "experiments" / "RESULTS.md"
     text = path.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{path}: the markers {BEGIN} / {END} are missing")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}")
+    if begin not in text or end not in text:
+        raise SystemExit(f"{path}: the markers {begin} / {end} are missing")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text(f"{head}{begin}\n{table}\n{end}{tail}")
+    tmp.replace(path)
 
 
 # ------------------------------------------------------------------------------------
@@ -414,8 +872,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("stage", choices=["select", "campaign", "summarize"])
     p.add_argument("--budget", type=int, help="env steps per run")
-    p.add_argument("--dist", default="clipped_gaussian", help="campaign's policy_dist")
-    p.add_argument("--norm", action="store_true", help="campaign: normalize_obs")
+    p.add_argument("--dist", help="campaign's policy_dist (default: the cpu preset's)")
+    p.add_argument(
+        "--norm",
+        action=argparse.BooleanOptionalAction,
+        help="campaign: normalize_obs (default: the cpu preset's)",
+    )
     p.add_argument(
         "--cars",
         default="active,passive,fixed_split",
@@ -431,8 +893,11 @@ def main(argv=None) -> int:
     if args.stage == "summarize":
         table = summarize_select()
         print(table)
+        campaign = summarize_campaign(FIGURE if args.write else None)
+        print(campaign)
         if args.write:
             write_results(table)
+            write_results(campaign, CAMPAIGN_BEGIN, CAMPAIGN_END)
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)
@@ -443,7 +908,12 @@ def main(argv=None) -> int:
         unknown = [c for c in cars if c not in KINDS]
         if unknown:
             p.error(f"--cars: unknown car(s) {unknown}: expected some of {list(KINDS)}")
-        runs = campaign_runs(args.budget or 100_000_000, args.dist, args.norm, cars)
+        from a4wd_jax.config import preset
+
+        base = preset("cpu")
+        dist = args.dist or base.policy_dist
+        norm = base.normalize_obs if args.norm is None else args.norm
+        runs = campaign_runs(args.budget or 100_000_000, dist, norm, cars)
     runs = [r for r in runs if r.name.startswith(args.only)]
     if args.list:
         for r in runs:

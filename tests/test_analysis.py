@@ -281,3 +281,23 @@ def test_finding_metrics_by_hand_and_mirrored():
         assert g[k] == pytest.approx(f[k]), k
     tel["fx"] = np.zeros_like(tel["drive_torque"])  # analyse reads the yaw moment too
     assert an.analyse(tel, (medium,), 1000.0)["findings"] == f
+
+
+def test_seed_band_by_hand():
+    inf = np.inf
+    curves = [
+        ([1, 2, 3], [inf, 90.0, 80.0]),
+        ([1, 2, 3], [inf, inf, 84.0]),
+        ([1, 2], [100.0, np.nan]),  # a shorter run; NaN: no value at step 2
+    ]
+    b = an.seed_band(curves)
+    np.testing.assert_array_equal(b["steps"], [1, 2, 3])
+    np.testing.assert_array_equal(b["n"], [3, 2, 2])
+    # step 1: (inf, inf, 100) -> median inf, only finite value 100;
+    # step 2: (90, inf) -> median inf (half are inf); step 3: (80, 84) -> 82.
+    assert b["median"][0] == inf and b["median"][1] == inf
+    assert b["median"][2] == pytest.approx(82.0)
+    np.testing.assert_allclose(b["low"], [100.0, 90.0, 80.0])
+    np.testing.assert_allclose(b["high"], [100.0, 90.0, 84.0])
+    empty = an.seed_band([])
+    assert empty["steps"].size == 0
