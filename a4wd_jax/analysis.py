@@ -290,8 +290,11 @@ def label_phases(telemetry: dict, turns, length: float) -> dict:
       length: [m] track length.
 
     Returns:
-      ``turn`` [T] int index into ``turns`` (-1 outside every window), ``phase`` [T]
-      int index into :data:`PHASES` (-1: none), ``apex`` [len(turns)] int sample index
+      ``turn`` [T] int index into ``turns`` (-1 outside every window; where two
+      windows overlap, the later turn's), ``phase`` [T] int index into
+      :data:`PHASES` (-1: none), ``phase_turn`` [T] int index of the turn whose rule
+      set the sample's phase (-1 with the phase; differs from ``turn`` on an exit
+      that overlaps the next turn's approach), ``apex`` [len(turns)] int sample index
       of each turn's driven apex (-1 if the lap never reached the turn).
     """
     s = _position(telemetry, length)
@@ -300,6 +303,7 @@ def label_phases(telemetry: dict, turns, length: float) -> dict:
     t_n = s.size
     turn_of = np.full(t_n, -1)
     phase = np.full(t_n, -1)
+    phase_turn = np.full(t_n, -1)
     apexes = np.full(len(turns), -1)
     for i, (t, (lo, hi)) in enumerate(
         zip(turns, turn_windows(turns, length), strict=True)
@@ -314,12 +318,16 @@ def label_phases(telemetry: dict, turns, length: float) -> dict:
         before = win[win < apex]
         after = win[win > apex]
         braking = ax < -A_LONG
-        phase[before[braking[before] & (np.abs(ax[before]) >= np.abs(ay[before]))]] = 0
-        phase[before[braking[before] & (np.abs(ay[before]) > np.abs(ax[before]))]] = 1
-        mid = core[(np.abs(ax[core]) <= A_LONG) & (np.abs(ay[core]) >= A_LAT)]
-        phase[mid] = 2
-        phase[after[ax[after] > A_LONG]] = 3
-    return {"turn": turn_of, "phase": phase, "apex": apexes}
+        lateral = np.abs(ay) > np.abs(ax)
+        for k, idx in (
+            (0, before[braking[before] & ~lateral[before]]),
+            (1, before[braking[before] & lateral[before]]),
+            (2, core[(np.abs(ax[core]) <= A_LONG) & (np.abs(ay[core]) >= A_LAT)]),
+            (3, after[ax[after] > A_LONG]),
+        ):
+            phase[idx] = k
+            phase_turn[idx] = i
+    return {"turn": turn_of, "phase": phase, "phase_turn": phase_turn, "apex": apexes}
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -549,15 +557,17 @@ FINDING_KEYS = (
 
 
 def side_wheels(labels: dict, turns) -> dict:
-    """Each sample's inside and outside wheels by its turn's direction.
+    """Each sample's inside and outside wheels by the direction of the turn whose
+    rule set its phase (``labels["phase_turn"]``; so the exit of a right-hander that
+    overlaps the approach of a left-hander stays a right-hander's). A short kink of
+    the other direction inside a merged turn counts as the turn's direction.
 
     Returns:
       ``inside_front``, ``inside_rear``, ``outside_front``, ``outside_rear``: [T] int
-      wheel indices (FL 0, FR 1, RL 2, RR 3); samples outside every turn get the
-      left-turn assignment and are masked by the callers (``labels["phase"] >= 0``
-      implies a turn).
+      wheel indices (FL 0, FR 1, RL 2, RR 3); samples without a phase get the
+      left-turn assignment and are masked by the callers (``labels["phase"] >= 0``).
     """
-    turn = np.asarray(labels["turn"])
+    turn = np.asarray(labels["phase_turn"])
     right = np.array([t.direction == "right" for t in turns] + [False])
     inside_front = right[turn].astype(int)  # turn -1 reads the trailing False
     return {
@@ -584,7 +594,9 @@ def finding_metrics(telemetry: dict, turns, length: float, labels=None) -> dict:
       mid-corner samples; ``mid_corner_net_inside`` / ``_outside``: mean net torque
       (drive - brake) [N m per wheel] of the inside / outside wheels there;
       ``inside_rear_braking``: share of the turn-in and mid-corner samples in which
-      the inside rear wheel brakes (brake torque > :data:`TORQUE_ON`);
+      the inside rear wheel brakes harder than the outside rear by more than
+      :data:`TORQUE_ON` (differential braking: an even brake on all four wheels,
+      the passive car's pedal, never counts);
     * (4) ``corner_drive_inside`` / ``_outside``: mean driving torque (the net torque
       where positive, else 0) [N m per wheel] of the inside / outside wheels over all
       corner-phase samples; ``medium_brake_rear_share``: the rear wheels' share of
@@ -605,7 +617,9 @@ def finding_metrics(telemetry: dict, turns, length: float, labels=None) -> dict:
     mid, entry, corner = phase == 2, (phase == 0) | (phase == 1), phase >= 0
     drive = net.clip(min=0.0)
     rows = np.arange(phase.size)
-    inside_rear_brakes = brake[rows, side["inside_rear"]] > TORQUE_ON
+    inside_rear_brakes = (
+        brake[rows, side["inside_rear"]] - brake[rows, side["outside_rear"]] > TORQUE_ON
+    )
     medium = [i for i, t in enumerate(turns) if t.group == "medium"]
     zone = entry & np.isin(labels["turn"], medium)
     brake_sum = brake[zone].sum(axis=0)

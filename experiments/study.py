@@ -439,32 +439,67 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+# The code a deterministic lap depends on besides the policy and config.json: a
+# change to any of these files re-evaluates the cached laps.
+EVAL_CODE = (
+    "cars.py",
+    "distributions.py",
+    "dynamics.py",
+    "env.py",
+    "evaluate.py",
+    "lidar.py",
+    "networks.py",
+    "normalization.py",
+    "powertrain.py",
+    "tire.py",
+    "track.py",
+    "train.py",
+    "wrappers.py",
+)
+
+
+def eval_key(export_dir: Path, policy: Path) -> str:
+    """SHA-256 over the policy file, the run's config.json and :data:`EVAL_CODE`."""
+    h = hashlib.sha256()
+    package = REPO / "a4wd_jax"
+    for path in (policy, export_dir / "config.json", *(package / f for f in EVAL_CODE)):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def policy_lap(export_dir: Path, which: str) -> dict | None:
     """The deterministic lap of a run's exported ``best`` or ``latest`` policy.
 
-    Evaluated once by `a4wd_jax.evaluate` into ``evaluation/<which>/`` (``lap_0.npz``,
-    ``summary.json``) and read from there while the policy file is unchanged (its
-    SHA-256 is in the summary); None when the run has no such policy.
+    Evaluated by `a4wd_jax.evaluate` into ``evaluation/<which>/`` (``lap_0.npz``,
+    ``summary.json``, written into a temporary folder and renamed when complete) and
+    read from there while :func:`eval_key` (policy, config and the evaluation's code)
+    is unchanged; None when the run has no such policy.
     """
+    from a4wd_jax import analysis as an
     from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
 
     policy = export_dir / (BEST_POLICY if which == "best" else LATEST_POLICY)
     if not policy.exists():
         return None
-    out, digest = export_dir / "evaluation" / which, _sha256(policy)
+    out, key = export_dir / "evaluation" / which, eval_key(export_dir, policy)
     cached = out / "summary.json"
-    if cached.exists():
+    if cached.exists() and (out / "lap_0.npz").exists():
         summary = json.loads(cached.read_text())
-        if summary.get("policy_sha256") == digest:
+        if summary.get("eval_key") == key:
             return summary
     from a4wd_jax.evaluate import evaluate
 
-    summary = evaluate(export_dir, checkpoint=which, out=out)
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    summary = evaluate(export_dir, checkpoint=which, out=tmp)
     where = export_dir.resolve()
     if where.is_relative_to(REPO):  # committed summaries name no machine's paths
         where = where.relative_to(REPO)
-    summary.update(run_dir=str(where), policy_sha256=digest)
-    cached.write_text(json.dumps(summary, indent=2))
+    summary.update(run_dir=str(where), eval_key=key)
+    summary = an.json_safe(summary)
+    (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
     return summary
 
 
@@ -488,10 +523,18 @@ def chunk_machines(export_dir: Path) -> str:
     path = export_dir / "chunks.jsonl"
     if not path.exists():
         return "-"
-    chunks = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    cpus = sorted({f"{c['cpu']} x{c['cores']}" for c in chunks})
+    chunks = []
+    for line in path.read_text().splitlines():
+        try:
+            chunks.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line torn by a crash: the others still say where it ran
+    cpus = sorted({f"{c.get('cpu', '?')} x{c.get('cores', '?')}" for c in chunks})
     loads = [c[k][0] for c in chunks for k in ("load_start", "load_end") if k in c]
-    return f"{', '.join(cpus)}, load {min(loads):.1f}-{max(loads):.1f}"
+    if not cpus:
+        return "-"
+    load = f"load {min(loads):.1f}-{max(loads):.1f}" if loads else "load ?"
+    return f"{', '.join(cpus)}, {load}"
 
 
 def _median_range(values, spec=".2f") -> str:
@@ -541,7 +584,7 @@ def campaign_car_table(by_car: dict[str, list[dict]]) -> list[str]:
 
         complete = sum(r["env_steps"] >= r["budget"] for r in rs)
         lines.append(
-            f"| {car} | {complete} of {len(rs)} | "
+            f"| {car} | {complete} of {len(CAMPAIGN_SEEDS)} | "
             f"{_median_range([r['best_lap'] for r in rs])} | "
             f"{_median_range([r['final_lap'] for r in rs])} | "
             f"{_median_range(millions('first_det_steps'), '.1f')} | "
@@ -634,7 +677,9 @@ def findings_table(laps: dict[str, list[dict]]) -> list[str]:
     cars = list(laps)
     lines = [
         "| quantity (median over the seeds' best laps) | "
-        + " | ".join(f"{c} ({len(laps[c])} laps)" for c in cars)
+        + " | ".join(
+            f"{c} ({len(laps[c])} of {len(CAMPAIGN_SEEDS)} laps)" for c in cars
+        )
         + " |",
         "| --- |" + " ---: |" * len(cars),
     ]
@@ -654,106 +699,163 @@ def _lap_or_inf(r: dict) -> float:
     return r["best_lap"] if math.isfinite(r["best_lap"]) else math.inf
 
 
-def _verdict(ok: bool | None) -> str:
-    return {True: "**confirmed**", False: "**not confirmed**"}.get(
-        ok, "**not measurable yet**"
-    )
+def _steps_or_inf(steps) -> float:
+    """Env steps of a milestone, a run that never reached it counting as infinitely
+    late (as a lap never finished counts as infinitely slow)."""
+    return math.inf if steps is None else steps
 
 
-def findings_lines(by_car: dict, laps: dict) -> list[str]:
-    """The study's findings (1)-(5), each with our number and a verdict."""
-    act, pas = by_car.get("active", []), by_car.get("passive", [])
-    la, lp = laps.get("active", []), laps.get("passive", [])
+@dataclasses.dataclass(frozen=True)
+class Evidence:
+    """What a comparison stands on: the cars' runs and their analysed best laps."""
 
-    def med(car_laps, *path):
-        return _car_median(car_laps, path)
+    by_car: dict  # car -> its run summaries (seeds of CAMPAIGN_SEEDS, skid 0)
+    laps: dict  # car -> analyse() of each seed's best-policy lap that finished
 
-    def known(*xs):
-        return all(math.isfinite(x) for x in xs)
+    def runs_final(self, *cars) -> bool:
+        """Every seed of every car named has its complete run."""
+        return all(
+            sorted(r["seed"] for r in self.by_car.get(c, [])) == list(CAMPAIGN_SEEDS)
+            and all(r["env_steps"] >= r["budget"] for r in self.by_car[c])
+            for c in cars
+        )
 
-    out = []
+    def laps_final(self, *cars) -> bool:
+        """Complete runs and an analysed (finished) best lap for every seed."""
+        return self.runs_final(*cars) and all(
+            len(self.laps.get(c, [])) == len(CAMPAIGN_SEEDS) for c in cars
+        )
+
+    def basis(self, *cars) -> str:
+        """'active 2 of 3 runs complete, 1 lap; ...'."""
+        return "; ".join(
+            f"{c} {sum(r['env_steps'] >= r['budget'] for r in self.by_car.get(c, []))}"
+            f" of {len(CAMPAIGN_SEEDS)} runs complete, {len(self.laps.get(c, []))} "
+            "analysed laps"
+            for c in cars
+        )
+
+    def median(self, car: str, *path) -> float:
+        return _car_median(self.laps.get(car, []), path)
+
+
+def _verdict(ok: bool | None, final: bool = True) -> str:
+    """The verdict word: provisional until the evidence is complete."""
+    if ok is None:
+        return "**not measurable yet**"
+    word = "confirmed" if ok else "not confirmed"
+    return f"**{word}**" if final else f"*provisionally {word}*"
+
+
+def _known(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def finding_1(ev: Evidence) -> str:
+    act, pas = ev.by_car.get("active", []), ev.by_car.get("passive", [])
     ta = statistics.median([_lap_or_inf(r) for r in act]) if act else math.nan
     tp = statistics.median([_lap_or_inf(r) for r in pas]) if pas else math.nan
-    ok1 = None if not (act and pas) or ta == tp == math.inf else ta < tp
-    out.append(
+    ok = None if not (act and pas) or ta == tp == math.inf else ta < tp
+    return (
         f"1. Active faster than passive (median best deterministic lap over the seeds, "
         f"a run without one infinitely slow): active {_fmt(ta)} s, passive "
-        f"{_fmt(tp)} s: {_verdict(ok1)}."
+        f"{_fmt(tp)} s: {_verdict(ok, ev.runs_final('active', 'passive'))}."
     )
-    ea, ep = med(la, "findings", "entry_g"), med(lp, "findings", "entry_g")
-    gain = 100.0 * (ea / ep - 1.0) if known(ea, ep) else math.nan
-    ok2 = None if not known(gain) else gain >= 12.5
-    out.append(
+
+
+def finding_2(ev: Evidence) -> str:
+    ea, ep = (
+        ev.median("active", "findings", "entry_g"),
+        ev.median("passive", "findings", "entry_g"),
+    )
+    gain = 100.0 * (ea / ep - 1.0) if _known(ea, ep) else math.nan
+    ok = None if not _known(gain) else gain >= 12.5
+    return (
         "2. About 25 % more combined g in braking and turn-in: active "
         f"{_fmt(ea, '.3f')} g, passive {_fmt(ep, '.3f')} g, gain "
         f"{_fmt(gain, '+.1f')} % (confirmed if at least half the study's 25 %): "
-        f"{_verdict(ok2)}."
+        f"{_verdict(ok, ev.laps_final('active', 'passive'))}."
     )
-    sa, sp = (
-        med(la, "findings", "mid_corner_steer_deg"),
-        med(lp, "findings", "mid_corner_steer_deg"),
-    )
-    ni, no = (
-        med(la, "findings", "mid_corner_net_inside"),
-        med(la, "findings", "mid_corner_net_outside"),
-    )
-    ra, rp = (
-        med(la, "findings", "inside_rear_braking"),
-        med(lp, "findings", "inside_rear_braking"),
-    )
-    ok3 = None if not known(sa, sp, ni, no, ra, rp) else sa < sp and ni < no and ra > rp
-    out.append(
+
+
+def finding_3(ev: Evidence) -> str:
+    f = ("findings",)
+    sa, sp = (ev.median(c, *f, "mid_corner_steer_deg") for c in ("active", "passive"))
+    ni = ev.median("active", *f, "mid_corner_net_inside")
+    no = ev.median("active", *f, "mid_corner_net_outside")
+    ra, rp = (ev.median(c, *f, "inside_rear_braking") for c in ("active", "passive"))
+    ok = None if not _known(sa, sp, ni, no, ra, rp) else sa < sp and ni < no and ra > rp
+    return (
         f"3. Less mid-corner steering, inside wheels' torque cut, inside-rear braking: "
         f"steer active {_fmt(sa)} deg against passive {_fmt(sp)} deg; active "
         f"mid-corner net torque inside {_fmt(ni, '.0f')} N m against outside "
-        f"{_fmt(no, '.0f')} N m; inside rear braking in {_fmt(ra, '.3f')} of the "
-        f"turn-in and mid-corner samples (passive {_fmt(rp, '.3f')}): {_verdict(ok3)}."
+        f"{_fmt(no, '.0f')} N m; the inside rear braking harder than the outside "
+        f"rear in {_fmt(ra, '.3f')} of the turn-in and mid-corner samples (passive "
+        f"{_fmt(rp, '.3f')}): {_verdict(ok, ev.laps_final('active', 'passive'))}."
     )
-    di, do = (
-        med(la, "findings", "corner_drive_inside"),
-        med(la, "findings", "corner_drive_outside"),
-    )
+
+
+def finding_4(ev: Evidence) -> str:
+    f = ("findings",)
+    di = ev.median("active", *f, "corner_drive_inside")
+    do = ev.median("active", *f, "corner_drive_outside")
     ba, bp = (
-        med(la, "findings", "medium_brake_rear_share"),
-        med(lp, "findings", "medium_brake_rear_share"),
+        ev.median(c, *f, "medium_brake_rear_share") for c in ("active", "passive")
     )
-    ok4 = None if not known(di, do, ba, bp) else do > di and ba > 0.5 and ba > bp
-    out.append(
+    ok = None if not _known(di, do, ba, bp) else do > di and ba > 0.5 and ba > bp
+    return (
         f"4. Outside wheels above inside wheels in torque, rear-biased braking in the "
         f"medium corners: active corner drive torque outside {_fmt(do, '.0f')} N m "
         f"against inside {_fmt(di, '.0f')} N m; rear share of the brake torque in "
         f"the medium corners' braking zones active {_fmt(ba, '.3f')}, passive "
-        f"{_fmt(bp, '.3f')} (its fixed brake split): {_verdict(ok4)}."
+        f"{_fmt(bp, '.3f')} (its fixed brake split): "
+        f"{_verdict(ok, ev.laps_final('active', 'passive'))}."
     )
-    parts, ok5 = [], []
-    for car, rs in by_car.items():
-        fs = [r["first_sampled_steps"] for r in rs if r["first_sampled_steps"]]
-        fd = [r["first_det_steps"] for r in rs if r["first_det_steps"]]
-        if fs and fd:
-            a, b = statistics.median(fs) / 1e6, statistics.median(fd) / 1e6
-            parts.append(f"{car} {a:.1f} M against {b:.1f} M")
-            ok5.append(a < b)
-    out.append(
+
+
+def finding_5(ev: Evidence) -> str:
+    parts, oks = [], []
+    for car, rs in ev.by_car.items():
+        fs = statistics.median(_steps_or_inf(r["first_sampled_steps"]) for r in rs)
+        fd = statistics.median(_steps_or_inf(r["first_det_steps"]) for r in rs)
+        if fs == fd == math.inf:
+            continue
+        parts.append(
+            f"{car} {_fmt(fs / 1e6, '.1f')} M against {_fmt(fd / 1e6, '.1f')} M"
+        )
+        oks.append(fs < fd)
+    ok = all(oks) if oks else None
+    return (
         "5. Sampled laps long before deterministic laps (median env steps of the first "
-        f"of each): {'; '.join(parts) or 'no car has both yet'}: "
-        f"{_verdict(all(ok5) if ok5 else None)}."
+        "of each, a run without one infinitely late): "
+        f"{'; '.join(parts) or 'no car has either yet'}: "
+        f"{_verdict(ok, ev.runs_final(*ev.by_car))}."
     )
-    return out
+
+
+def findings_lines(ev: Evidence) -> list[str]:
+    """The study's findings (1)-(5), each with our number and a verdict (provisional
+    until every seed's run is complete and, for (2)-(4), every seed's best lap is
+    analysed), and what they stand on."""
+    return [
+        f"Evidence: {ev.basis(*ev.by_car)}.",
+        "",
+        *(f(ev) for f in (finding_1, finding_2, finding_3, finding_4, finding_5)),
+    ]
 
 
 def _finished(lap: dict | None) -> bool:
     return bool(lap and lap["finished"])
 
 
-def targets_lines(by_car: dict, laps: dict) -> list[str]:
+def targets_lines(ev: Evidence) -> list[str]:
     """The study issue's targets, measured."""
-    la, lp = laps.get("active", []), laps.get("passive", [])
-    four = _car_median(la, ("wheels", "four_wheel_braking"))
-    da, dp = (_car_median(x, ("wheels", "decel_p95")) for x in (la, lp))
-    corr = _car_median(la, ("wheels", "yaw_moment", "corr_total"))
+    four = ev.median("active", "wheels", "four_wheel_braking")
+    da, dp = (ev.median(c, "wheels", "decel_p95") for c in ("active", "passive"))
+    corr = ev.median("active", "wheels", "yaw_moment", "corr_total")
     lapped = [
         f"{r['car']} s{r['seed']}: {'yes' if _finished(r['best_now']) else 'no'}"
-        for rs in by_car.values()
+        for rs in ev.by_car.values()
         for r in rs
     ]
     return [
@@ -762,8 +864,8 @@ def targets_lines(by_car: dict, laps: dict) -> list[str]:
         f"braking zones active {_fmt(da, '.3f')} g, passive {_fmt(dp, '.3f')} g "
         "(target: active >= passive).",
         f"- Direct yaw moment of the active car's wheel forces against a_y over the "
-        f"corner phases: correlation {_fmt(corr, '+.3f')} (target |r| >= 0.5; per "
-        "phase in the table above).",
+        f"corner phases: correlation {_fmt(corr, '+.3f')} (target >= +0.5: the moment "
+        "turns the car into the corner; per phase in the table above).",
         "- Every seed's best policy laps now (re-evaluated from the committed file): "
         + ("; ".join(lapped) or "no run yet")
         + ".",
@@ -793,9 +895,35 @@ def seed_bands(dirs_by_car: dict) -> dict:
     return bands
 
 
-def summarize_campaign(figure: Path | None = FIGURE) -> str:
-    """The campaign's section of RESULTS.md (evaluating uncached policies first)."""
+def campaign_evidence(runs: list[dict], dist: str, norm: bool) -> Evidence:
+    """The runs the findings stand on: seeds 0-2 at skid factor 0 with the campaign's
+    setting (runs of another setting are listed in the table but not counted)."""
     from a4wd_jax.cars import KINDS
+
+    main = [
+        r
+        for r in runs
+        if r["skid_factor"] == 0
+        and r["seed"] in CAMPAIGN_SEEDS
+        and (r["policy_dist"], r["normalize_obs"]) == (dist, norm)
+    ]
+    seen = [(r["car"], r["seed"]) for r in main]
+    if len(seen) != len(set(seen)):
+        raise SystemExit(f"two campaign runs of one (car, seed) among {sorted(seen)}")
+    by_car = {c: [r for r in main if r["car"] == c] for c in KINDS}
+    by_car = {c: rs for c, rs in by_car.items() if rs}
+    laps = {
+        c: [x for r in rs if (x := lap_analysis(r["dir"]))] for c, rs in by_car.items()
+    }
+    return Evidence(by_car, laps)
+
+
+def summarize_campaign(figure: Path | None = FIGURE) -> str:
+    """The campaign's section of RESULTS.md. Evaluates every run's best policy whose
+    cached lap is missing or stale (`policy_lap`: this writes ``evaluation/best/``
+    into the run's export) and, with ``figure``, draws the learning curves."""
+    from a4wd_jax.cars import KINDS
+    from a4wd_jax.config import preset
 
     base = RESULTS / "campaign"
     dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
@@ -808,40 +936,37 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         r.update(dir=d, machine=chunk_machines(d), best_now=best and best["laps"][0])
         runs.append(r)
     runs.sort(key=lambda r: (KINDS.index(r["car"]), r["skid_factor"], r["seed"]))
-    main = [r for r in runs if r["skid_factor"] == 0 and r["seed"] in CAMPAIGN_SEEDS]
-    by_car = {c: [r for r in main if r["car"] == c] for c in KINDS}
-    by_car = {c: rs for c, rs in by_car.items() if rs}
-    laps = {
-        c: [x for r in rs if (x := lap_analysis(r["dir"]))] for c, rs in by_car.items()
-    }
+    cpu = preset("cpu")
+    ev = campaign_evidence(runs, cpu.policy_dist, cpu.normalize_obs)
+    setting = cpu.policy_dist + (" + obs norm" if cpu.normalize_obs else "")
     lines = [
+        f"Setting: `{setting}` (the `cpu` preset's default, chosen in §1).",
+        "",
         "### Runs",
         "",
         *campaign_runs_table(runs),
         "",
         "### Per car (seeds 0-2, skid factor 0): median [min, max] (runs with a value)",
         "",
-        *campaign_car_table(by_car),
+        *campaign_car_table(ev.by_car),
         "",
         "### The study's findings, measured",
         "",
-        *findings_table(laps),
+        *findings_table(ev.laps),
         "",
-        *findings_lines(by_car, laps),
+        *findings_lines(ev),
         "",
         "### Targets",
         "",
-        *targets_lines(by_car, laps),
+        *targets_lines(ev),
     ]
     if figure is not None:
         from a4wd_jax.analyze import fig_seed_curves
 
-        bands = seed_bands({c: [r["dir"] for r in rs] for c, rs in by_car.items()})
+        bands = seed_bands({c: [r["dir"] for r in rs] for c, rs in ev.by_car.items()})
         fig_seed_curves(bands, figure)
-        lines += [
-            "",
-            f"![learning curves]({os.path.relpath(figure, REPO / 'experiments')})",
-        ]
+        rel = os.path.relpath(figure, REPO / "experiments")
+        lines += ["", f"![learning curves: median and range over seeds]({rel})"]
     return "\n".join(lines)
 
 

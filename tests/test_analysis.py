@@ -249,6 +249,7 @@ def test_finding_metrics_by_hand_and_mirrored():
     s = tel["s"]
     turn_in = (s >= 280) & (s < 300)
     tel["ay"] = np.where(turn_in, -1.2 * G, tel["ay"])  # turn-in: sqrt(0.6^2+1.2^2) g
+    tel["brake_torque"][turn_in, 3] += 100.0  # the inside rear (RR) brakes harder
     medium = an.Turn("T1", "test", 300.0, 350.0, 400.0, "right", "medium")
     f = an.finding_metrics(tel, (medium,), 1000.0)
     assert tuple(f) == an.FINDING_KEYS
@@ -260,12 +261,15 @@ def test_finding_metrics_by_hand_and_mirrored():
     # Mid-corner (300-400 m): the outside wheels (FL, RL) drive 300, the inside 100.
     assert f["mid_corner_net_inside"] == pytest.approx(100.0)
     assert f["mid_corner_net_outside"] == pytest.approx(300.0)
-    # The inside rear (RR) brakes in the 20 turn-in samples, of 20 + 101.
+    # The inside rear (RR) brakes 100 N m harder than the outside rear in the 20
+    # turn-in samples, of 20 + 101 (in the braking phase both rears brake 600).
     assert f["inside_rear_braking"] == pytest.approx(20 / 121)
     # All 311 window samples are in some phase; drive only after the braking zone.
     assert f["corner_drive_outside"] == pytest.approx(300.0 * 161 / 311)
     assert f["corner_drive_inside"] == pytest.approx(100.0 * 161 / 311)
-    assert f["medium_brake_rear_share"] == pytest.approx(1200.0 / 1600.0)
+    # Rear share over the 150 braking-zone samples: (2 x 600 + 100 in 20 of them).
+    rear, front = 1200.0 + 100.0 * 20 / 150, 400.0
+    assert f["medium_brake_rear_share"] == pytest.approx(rear / (rear + front))
     # Not a medium corner: no medium braking zone.
     other = an.finding_metrics(tel, (TURN,), 1000.0)
     assert np.isnan(other["medium_brake_rear_share"])
@@ -301,3 +305,17 @@ def test_seed_band_by_hand():
     np.testing.assert_allclose(b["high"], [100.0, 90.0, 84.0])
     empty = an.seed_band([])
     assert empty["steps"].size == 0
+
+
+def test_an_exit_overlapping_the_next_turn_keeps_its_own_sides():
+    # The right-hander's window ends 60 m after it (460 m); a left-hander from
+    # 470 m has its window from the right-hander's end (400 m): 400-460 m overlap.
+    tel = _corner_telemetry()
+    left = an.Turn("T2", "test", 470.0, 495.0, 520.0, "left", "g")
+    lab = an.label_phases(tel, (TURN, left), 1000.0)
+    exit_ = np.arange(401, 461)
+    assert np.all(lab["turn"][exit_] == 1)  # the window's label: the later turn
+    assert np.all(lab["phase"][exit_] == 3) and np.all(lab["phase_turn"][exit_] == 0)
+    side = an.side_wheels(lab, (TURN, left))
+    assert np.all(side["inside_front"][exit_] == 1)  # FR: a right-hander's inside
+    assert np.all(side["outside_rear"][exit_] == 2)  # RL

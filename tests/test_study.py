@@ -133,89 +133,149 @@ def _lap(**findings):
     return {"findings": findings, "wheels": wheels}
 
 
-def test_findings_verdicts_by_hand(study):
-    # Active laps faster in the median (90 < 92; one passive seed never lapped: inf).
-    by_car = {
-        "active": [
-            {"best_lap": 91.0, "first_sampled_steps": 5e6, "first_det_steps": 9e6},
-            {"best_lap": 89.0, "first_sampled_steps": 6e6, "first_det_steps": 8e6},
-        ],
-        "passive": [
-            {"best_lap": 92.0, "first_sampled_steps": 7e6, "first_det_steps": 6e6},
-            {
-                "best_lap": math.nan,
-                "first_sampled_steps": None,
-                "first_det_steps": None,
-            },
-        ],
-    }
-    common = dict(mid_corner_net_inside=50.0, mid_corner_net_outside=200.0)
-    laps = {
-        "active": [
-            _lap(
-                entry_g=1.30,
-                mid_corner_steer_deg=5.0,
-                inside_rear_braking=0.3,
-                corner_drive_inside=100.0,
-                corner_drive_outside=300.0,
-                medium_brake_rear_share=0.6,
-                four=0.9,
-                decel=1.8,
-                corr=0.7,
-                **common,
-            ),
-            _lap(
-                entry_g=1.20,
-                mid_corner_steer_deg=6.0,
-                inside_rear_braking=0.1,
-                corner_drive_inside=100.0,
-                corner_drive_outside=300.0,
-                medium_brake_rear_share=0.7,
-                four=0.7,
-                decel=1.6,
-                corr=0.5,
-                **common,
-            ),
-        ],
-        "passive": [
-            _lap(
-                entry_g=1.00,
-                mid_corner_steer_deg=8.0,
-                inside_rear_braking=0.1,
-                medium_brake_rear_share=0.27,
-                decel=1.5,
-            ),
-        ],
-    }
-    lines = study.findings_lines(by_car, laps)
-    assert len(lines) == 5
-    # (1) median of (91, 89) = 90 against median of (92, inf) = inf.
-    assert "active 90.00 s, passive - s" in lines[0] and "**confirmed**" in lines[0]
-    # (2) median entry g 1.25 against 1.00: +25.0 %.
-    assert "gain +25.0 %" in lines[1] and "**confirmed**" in lines[1]
-    # (3) steer 5.5 < 8; inside 50 < outside 200; inside-rear 0.2 > 0.1.
-    assert "steer active 5.50 deg" in lines[2] and "**confirmed**" in lines[2]
-    # (4) the passive car has no drive numbers needed; rear share 0.65 > 0.5, > 0.27.
-    assert "active 0.650, passive 0.270" in lines[3] and "**confirmed**" in lines[3]
-    # (5) passive's first sampled lap (7 M) came after its first deterministic (6 M).
-    assert "active 5.5 M against 8.5 M; passive 7.0 M against 6.0 M" in lines[4]
-    assert "**not confirmed**" in lines[4]
-    # A gain below half the study's 25 % is not a confirmation.
-    laps["passive"][0]["findings"]["entry_g"] = 1.15
-    assert "**not confirmed**" in study.findings_lines(by_car, laps)[1]
-    # Without laps of a car the comparisons are not measurable, not failed.
-    empty = study.findings_lines(by_car, {"active": laps["active"], "passive": []})
-    assert "**not measurable yet**" in empty[1] and "**not measurable yet**" in empty[2]
+def _runs(car, laps, sampled, det, steps=100):
+    return [
+        {
+            "car": car,
+            "seed": seed,
+            "best_lap": lap,
+            "first_sampled_steps": fs,
+            "first_det_steps": fd,
+            "env_steps": steps,
+            "budget": 100,
+            "best_now": {"finished": math.isfinite(lap)},
+        }
+        for seed, (lap, fs, fd) in enumerate(zip(laps, sampled, det, strict=True))
+    ]
 
-    for car, rs in by_car.items():
-        for seed, r in enumerate(rs):
-            r.update(car=car, seed=seed)
-    by_car["active"][0]["best_now"] = {"finished": True}
-    by_car["active"][1]["best_now"] = None
-    for r in by_car["passive"]:
-        r["best_now"] = {"finished": False}
-    t = study.targets_lines(by_car, laps)
-    assert "wheels: 0.800 (target >= 0.8)" in t[0]  # median of 0.9 and 0.7
+
+ACTIVE = dict(
+    entry_g=1.25,
+    mid_corner_steer_deg=5.5,
+    mid_corner_net_inside=50.0,
+    mid_corner_net_outside=200.0,
+    inside_rear_braking=0.2,
+    corner_drive_inside=100.0,
+    corner_drive_outside=300.0,
+    medium_brake_rear_share=0.65,
+)
+PASSIVE = dict(
+    entry_g=1.00,
+    mid_corner_steer_deg=8.0,
+    inside_rear_braking=0.0,
+    medium_brake_rear_share=0.27,
+)
+
+
+def _evidence(study, active=None, passive=None, steps=100):
+    nan = math.nan
+    by_car = {
+        # Medians: best laps 90 (89, 90, 91); first sampled 6 M, first det. 9 M.
+        "active": _runs(
+            "active", [91.0, 89.0, 90.0], [5e6, 6e6, 7e6], [9e6, 8e6, 10e6]
+        ),
+        # Best laps (92, inf, 93): median 93; first sampled 7 M after det. 6 M.
+        "passive": _runs(
+            "passive", [92.0, nan, 93.0], [7e6, 8e6, 6e6], [6e6, None, 5e6], steps
+        ),
+    }
+    a = [
+        _lap(**{**ACTIVE, **(active or {})}, four=f, decel=d, corr=c)
+        for f, d, c in ((0.9, 1.8, 0.7), (0.7, 1.6, 0.5), (0.8, 1.7, 0.6))
+    ]
+    b = [_lap(**{**PASSIVE, **(passive or {})}, decel=1.5) for _ in range(3)]
+    return study.Evidence(by_car, {"active": a, "passive": b})
+
+
+def test_findings_verdicts_by_hand(study):
+    lines = study.findings_lines(_evidence(study))
+    assert lines[0].startswith("Evidence: active 3 of 3 runs complete, 3 analysed laps")
+    f1, f2, f3, f4, f5 = lines[2:]
+    assert "active 90.00 s, passive 93.00 s" in f1 and "**confirmed**" in f1
+    assert "gain +25.0 %" in f2 and "**confirmed**" in f2
+    assert "steer active 5.50 deg" in f3 and "**confirmed**" in f3
+    assert "active 0.650, passive 0.270" in f4 and "**confirmed**" in f4
+    # Passive: first sampled (6, 7, 8) M -> 7 M; first det. (6, inf, 5) M -> 6 M.
+    assert "active 6.0 M against 9.0 M; passive 7.0 M against 6.0 M" in f5
+    assert "**not confirmed**" in f5
+
+
+@pytest.mark.parametrize(
+    "line, active, passive",
+    [
+        (3, {"entry_g": 1.10}, {}),  # +10 %: less than half the study's 25 %
+        (4, {"mid_corner_steer_deg": 8.5}, {}),  # more steering than passive
+        (4, {"mid_corner_net_inside": 250.0}, {}),  # inside above outside
+        (4, {}, {"inside_rear_braking": 0.3}),  # passive's inside rear brakes more
+        (5, {"corner_drive_inside": 400.0}, {}),  # inside wheels drive harder
+        (5, {"medium_brake_rear_share": 0.45}, {}),  # front-biased
+        (5, {}, {"medium_brake_rear_share": 0.7}),  # no more rear-biased than passive
+    ],
+)
+def test_each_clause_of_a_finding_can_fail(study, line, active, passive):
+    lines = study.findings_lines(_evidence(study, active, passive))
+    assert "**not confirmed**" in lines[line], lines[line]
+
+
+def test_verdicts_are_provisional_until_every_run_is_complete(study):
+    ev = _evidence(study, steps=50)  # the passive runs at half their budget
+    lines = study.findings_lines(ev)
+    assert "passive 0 of 3 runs complete" in lines[0]
+    assert "*provisionally confirmed*" in lines[2]
+    assert "**" not in lines[2]
+    # Two of three analysed active laps: (2)-(4) provisional, (1) and (5) not.
+    full = _evidence(study)
+    few = study.Evidence(full.by_car, {**full.laps, "active": full.laps["active"][:2]})
+    lines = study.findings_lines(few)
+    assert "**confirmed**" in lines[2]
+    assert all("*provisionally" in lines[i] for i in (3, 4, 5))
+    # Without any analysed lap of a car, (2)-(4) are not measurable.
+    none = study.Evidence(full.by_car, {**full.laps, "passive": []})
+    lines = study.findings_lines(none)
+    assert all("**not measurable yet**" in lines[i] for i in (3, 4, 5))
+
+
+def test_targets_lines_by_hand(study):
+    ev = _evidence(study)
+    ev.by_car["passive"][1]["best_now"] = None  # no best policy at all
+    t = study.targets_lines(ev)
+    assert "wheels: 0.800 (target >= 0.8)" in t[0]  # median of 0.9, 0.7, 0.8
     assert "active 1.700 g, passive 1.500 g" in t[0]
     assert "correlation +0.600" in t[1]
-    assert "active s0: yes; active s1: no; passive s0: no; passive s1: no" in t[2]
+    assert "active s0: yes; active s1: yes; active s2: yes; passive s0: yes; " in t[2]
+    assert "passive s1: no; passive s2: yes" in t[2]
+
+
+def test_policy_lap_is_evaluated_once_per_policy_config_and_code(
+    study, tmp_path, monkeypatch
+):
+    import a4wd_jax.evaluate
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    assert study.policy_lap(run, "best") is None  # no best policy exported
+    (run / "best_policy.msgpack").write_bytes(b"policy 1")
+    calls = []
+
+    def fake_evaluate(run_dir, checkpoint, out):
+        calls.append(checkpoint)
+        out.mkdir(parents=True)
+        (out / "lap_0.npz").write_bytes(b"")
+        (out / "summary.json").write_text("{}")
+        return {"laps": [{"finished": True, "lap_time": math.nan}]}
+
+    monkeypatch.setattr(a4wd_jax.evaluate, "evaluate", fake_evaluate)
+    first = study.policy_lap(run, "best")
+    assert calls == ["best"] and first["laps"][0]["lap_time"] is None  # JSON-safe
+    assert first["run_dir"] == str(run.resolve())  # outside the repository: absolute
+    assert not (run / "evaluation" / "best.tmp").exists()
+    assert study.policy_lap(run, "best") == first and calls == ["best"]  # cached
+    (run / "config.json").write_text('{"seed": 1}')
+    study.policy_lap(run, "best")
+    (run / "best_policy.msgpack").write_bytes(b"policy 2")
+    study.policy_lap(run, "best")
+    assert calls == ["best"] * 3  # a new config, then a new policy: evaluated again
+    (run / "evaluation" / "best" / "lap_0.npz").unlink()
+    study.policy_lap(run, "best")
+    assert len(calls) == 4  # the lap file lost: evaluated again
