@@ -29,6 +29,7 @@ results.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -433,6 +434,7 @@ def summarize_select() -> str:
 
 CAMPAIGN_SEEDS = (0, 1, 2)
 FIGURE = REPO / "docs" / "results" / "campaign_learning_curves.png"
+LAP_FIGURES = REPO / "docs" / "results" / "campaign"  # `analyze` of the median laps
 
 
 def _sha256(path: Path) -> str:
@@ -918,6 +920,48 @@ def campaign_evidence(runs: list[dict], dist: str, norm: bool) -> Evidence:
     return Evidence(by_car, laps)
 
 
+def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
+    """Per car the seed whose best-policy lap is the median of the finished ones
+    (of two, the faster) and that lap's telemetry file."""
+    out = {}
+    for car, rs in ev.by_car.items():
+        laps = []
+        for r in rs:
+            path = r["dir"] / "evaluation" / "best" / "lap_0.npz"
+            if _finished(r.get("best_now")) and path.exists():
+                laps.append((r["best_now"]["lap_time"], r["seed"], path))
+        if laps:
+            laps.sort()
+            _, seed, path = laps[(len(laps) - 1) // 2]
+            out[car] = (seed, path)
+    return out
+
+
+def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
+    """`a4wd_jax.analyze`'s figures of every car's median-seed best lap, overlaid
+    (active first); the lines of RESULTS.md that show them."""
+    from a4wd_jax.analyze import analyze
+
+    picks = median_seed_laps(ev)
+    if not picks:
+        return []
+    labels = [f"PPO {car} s{seed}" for car, (seed, _) in picks.items()]
+    specs = [os.path.relpath(p, REPO) for _, p in picks.values()]
+    with contextlib.chdir(REPO):  # analysis.json names the laps relative to the repo
+        report = analyze(specs, out=os.path.relpath(out, REPO), labels=labels)
+    rel = os.path.relpath(out, REPO / "experiments")
+    figures = report["figures"]
+    names = [k for k in figures if k in ("gg", "phases") or k.startswith("lap_")]
+    lines = [
+        "Each car's median-seed best lap (" + ", ".join(labels) + "), by "
+        "`python -m a4wd_jax.analyze` (all figures and `analysis.json` in "
+        f"`{os.path.relpath(out, REPO)}/`):",
+        "",
+    ]
+    lines += [f"![{n}]({rel}/{Path(figures[n]).name})" for n in names]
+    return lines
+
+
 def summarize_campaign(figure: Path | None = FIGURE) -> str:
     """The campaign's section of RESULTS.md. Evaluates every run's best policy whose
     cached lap is missing or stale (`policy_lap`: this writes ``evaluation/best/``
@@ -967,6 +1011,7 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         fig_seed_curves(bands, figure)
         rel = os.path.relpath(figure, REPO / "experiments")
         lines += ["", f"![learning curves: median and range over seeds]({rel})"]
+        lines += ["", *lap_figures(ev)]
     return "\n".join(lines)
 
 

@@ -279,3 +279,37 @@ def test_policy_lap_is_evaluated_once_per_policy_config_and_code(
     (run / "evaluation" / "best" / "lap_0.npz").unlink()
     study.policy_lap(run, "best")
     assert len(calls) == 4  # the lap file lost: evaluated again
+
+
+def test_median_seed_lap_is_picked_per_car(study, tmp_path):
+    def run(car, seed, lap):
+        d = tmp_path / f"{car}{seed}"
+        (d / "evaluation" / "best").mkdir(parents=True)
+        (d / "evaluation" / "best" / "lap_0.npz").write_bytes(b"")
+        finished = math.isfinite(lap)
+        return {
+            "car": car,
+            "seed": seed,
+            "dir": d,
+            "best_now": {"finished": finished, "lap_time": lap},
+        }
+
+    by_car = {
+        "active": [
+            run("active", 0, 90.0),
+            run("active", 1, 88.0),
+            run("active", 2, 92.0),
+        ],
+        "passive": [
+            run("passive", 0, math.nan),
+            run("passive", 1, 95.0),
+            run("passive", 2, 93.0),
+        ],
+        "fixed_split": [run("fixed_split", 0, math.nan)],
+    }
+    picks = study.median_seed_laps(study.Evidence(by_car, {}))
+    # active: (88, 90, 92) -> 90, seed 0; passive: two finished -> the faster, seed 2.
+    assert {c: s for c, (s, _) in picks.items()} == {"active": 0, "passive": 2}
+    assert (
+        picks["active"][1] == tmp_path / "active0" / "evaluation" / "best" / "lap_0.npz"
+    )
