@@ -185,6 +185,22 @@ def mode_action(kind: str, head: jax.Array) -> jax.Array:
     return to_action(kind, mean)
 
 
+def clipped_gaussian_mean(mean: jax.Array, std: jax.Array) -> jax.Array:
+    """``E[clip(u, -1, 1)]`` for ``u ~ N(mean, std)``: the action the car receives on
+    average under the clipped Gaussian (element-wise, closed form).
+
+    With ``a = (-1 - mean) / std``, ``b = (1 - mean) / std``, ``Phi`` and ``phi`` the
+    standard normal's distribution and density: ``-Phi(a) + (1 - Phi(b)) + mean
+    (Phi(b) - Phi(a)) - std (phi(b) - phi(a))``. It differs from the deterministic
+    action ``clip(mean, -1, 1)`` where the spread reaches a bound: a mean of 1 with
+    ``std`` 0.6 gives 0.76, not 1.
+    """
+    a, b = (-1.0 - mean) / std, (1.0 - mean) / std
+    cdf_a, cdf_b = jax.scipy.stats.norm.cdf(a), jax.scipy.stats.norm.cdf(b)
+    pdf_a, pdf_b = jax.scipy.stats.norm.pdf(a), jax.scipy.stats.norm.pdf(b)
+    return -cdf_a + (1.0 - cdf_b) + mean * (cdf_b - cdf_a) - std * (pdf_b - pdf_a)
+
+
 def action_std(kind: str, head: jax.Array) -> jax.Array:
     """Per-component spread ``[..., A]``: the Gaussian's sigma (before the clip or
     the squash) or the Beta action's standard deviation on (-1, 1)."""

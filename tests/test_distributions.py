@@ -147,3 +147,18 @@ def test_beta_stays_inside_and_finite_at_extreme_heads():
 def test_unknown_kind_is_refused():
     with pytest.raises(ValueError, match="unknown policy_dist 'gamma'"):
         dist.check_kind("gamma")
+
+
+@pytest.mark.parametrize(
+    "mean, std", [(1.0, 0.6), (1.5, 0.6), (0.3, 0.1), (-0.2, 2.0), (-3.0, 0.5)]
+)
+def test_clipped_gaussian_mean_against_numerical_integration(mean, std):
+    want = integrate.quad(
+        lambda u: np.clip(u, -1.0, 1.0) * st.norm.pdf(u, mean, std), -np.inf, np.inf
+    )[0]
+    got = dist.clipped_gaussian_mean(jnp.float32(mean), jnp.float32(std))
+    assert float(got) == pytest.approx(want, abs=2e-6)
+    # A narrow Gaussian inside the bounds is its mean; far outside, the bound.
+    assert float(dist.clipped_gaussian_mean(jnp.float32(0.3), jnp.float32(1e-3))) == (
+        pytest.approx(0.3, abs=1e-6)
+    )
