@@ -49,7 +49,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from a4wd_jax import analysis as an  # noqa: E402
-from a4wd_jax import cars, plots  # noqa: E402
+from a4wd_jax import cars, plots, xla_cache  # noqa: E402
 from a4wd_jax import track as trk  # noqa: E402
 
 WHEEL_COLORS = {
@@ -644,6 +644,7 @@ def main(argv: list[str] | None = None) -> int:
         help="overlay each car's quasi-steady-state lap (a4wd_jax.references)",
     )
     args = p.parse_args(argv)
+    xla_cache.enable()
     try:
         report = analyze(
             [args.source, *args.compare], args.out, args.track, args.labels, args.qss

@@ -45,7 +45,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from a4wd_jax import analysis
+from a4wd_jax import analysis, xla_cache
 from a4wd_jax.config import TrainConfig
 
 
@@ -253,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give a run directory, or --controller with --car")
     if args.controller is not None and (args.run_dir is not None or args.car is None):
         p.error("--controller takes --car and no run directory")
+    xla_cache.enable()
     try:
         if args.controller is not None:
             summary = evaluate_controller(

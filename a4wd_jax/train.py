@@ -44,7 +44,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from a4wd_jax import analysis, ppo, rundir, wrappers
+from a4wd_jax import analysis, ppo, rundir, wrappers, xla_cache
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import distributions as dist
 from a4wd_jax import normalization as obs_norm
@@ -766,6 +766,7 @@ def resume_config(args) -> tuple[rundir.RunDir, TrainConfig]:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     command = [sys.argv[0], *(sys.argv[1:] if argv is None else argv)]
+    xla_cache.enable()
     from a4wd_jax.track import TrackError
 
     try:

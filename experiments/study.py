@@ -1060,6 +1060,9 @@ def main(argv=None) -> int:
         "--write", action="store_true", help="summarize: update experiments/RESULTS.md"
     )
     args = p.parse_args(argv)
+    from a4wd_jax import xla_cache
+
+    xla_cache.enable()
     if args.stage == "summarize":
         table = summarize_select()
         print(table)

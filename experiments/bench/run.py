@@ -391,7 +391,7 @@ def baseline_tree(commit: str, folder: Path) -> Path:
 
 def spawn(root: Path, spec: dict, *, pin: int | None = None, timeout: float = 1800):
     """Start one measurement of the package in ``root`` in a fresh process."""
-    env = dict(os.environ, PYTHONPATH=str(root))
+    env = dict(os.environ, PYTHONPATH=str(root), A4WD_JAX_CACHE="off")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)  # compile times are not measured
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
     if pin is not None:
@@ -460,7 +460,9 @@ def train_end_to_end(root: Path, preset: str, envs: int, steps: int) -> dict:
             str(max(1, steps // 2)),
             "--no-progress",
         ]
-        env = dict(os.environ, PYTHONPATH=str(root))
+        # A cold start, as on a fresh machine and as the baseline (which has no
+        # cache): neither JAX's variable nor the CLI's own cache (a4wd_jax.xla_cache).
+        env = dict(os.environ, PYTHONPATH=str(root), A4WD_JAX_CACHE="off")
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
         before = load()
         t0 = time.perf_counter()
