@@ -482,6 +482,7 @@ def train(
     trainer: Trainer | None = None,
     command: list[str] | None = None,
     overwrite: bool = False,
+    deadline: float | None = None,
 ) -> ppo.TrainState:
     """Train until ``config.total_steps`` env steps; returns the final state.
 
@@ -497,6 +498,9 @@ def train(
         compilation).
       command: the command line to record (default ``sys.argv``).
       overwrite: a new run may replace an earlier run's files in ``run_dir``.
+      deadline: a ``time.time()`` value: stop (with a checkpoint, as if interrupted)
+        after the first compiled call that ends at or after it (chunks of a fixed
+        wall time, as ``experiments/study.py --minutes``).
 
     Raises:
       RunDirError: the folder is in use (new run) or a fixed field changed (resume).
@@ -507,17 +511,27 @@ def train(
         trainer = Trainer(config)  # a bad track fails here, before the folder exists
     run = rundir.RunDir(run_dir).lock()
     try:
-        return _train(
-            config, run, resume, progress, stop_after_iterations, trainer, command,
-            overwrite,
-        )  # fmt: skip
+        stop = Stop(stop_after_iterations, deadline)
+        return _train(config, run, resume, progress, stop, trainer, command, overwrite)
     finally:
         run.unlock()
 
 
-def _train(
-    config, run, resume, progress, stop_after_iterations, trainer, command, overwrite
-):
+@dataclasses.dataclass(frozen=True)
+class Stop:
+    """When a training call stops early: after ``calls`` compiled calls, or after the
+    call that ends at or after the ``deadline`` (``time.time()``); None: never."""
+
+    calls: int | None = None
+    deadline: float | None = None
+
+    def now(self, calls: int) -> bool:
+        return (self.calls is not None and calls >= self.calls) or (
+            self.deadline is not None and time.time() >= self.deadline
+        )
+
+
+def _train(config, run, resume, progress, stop, trainer, command, overwrite):
     """:func:`train` in a run directory that this process holds."""
     eval_steps = None
     if resume:
@@ -615,9 +629,7 @@ def _train(
                     lap_expt=f"{exploited['lap_time_exploited']:.1f}",
                     refresh=False,
                 )
-            if interrupted["flag"] or (
-                stop_after_iterations is not None and calls >= stop_after_iterations
-            ):
+            if interrupted["flag"] or stop.now(calls):
                 break
         last_good = checkpoint(ts)
         if interrupted["flag"]:

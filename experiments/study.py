@@ -194,23 +194,15 @@ def train_run(run: Run, deadline: float) -> bool:
     trainer = train.Trainer(config)
     chunk = {"start_utc": _utc(), "env_steps_from": steps_done(run_dir), **machine()}
     chunk["load_start"] = chunk.pop("load")
-    remaining = deadline - time.time()
-    if remaining <= 0:
+    if time.time() >= deadline:
         return False
-    # One compiled call is one iteration; stop_after_iterations bounds the chunk by
-    # the iterations that fit the time left at the last measured rate (a first guess
-    # of 20,000 env steps/s before any rate is known).
-    rate = _rate(run_dir) or 20_000.0
-    calls = None
-    if math.isfinite(remaining):
-        calls = max(1, int(remaining * rate / config.batch_size))
     train.train(
         config,
         run_dir,
         resume=resume,
         progress=False,
-        stop_after_iterations=calls,
         trainer=trainer,
+        deadline=deadline if math.isfinite(deadline) else None,
     )
     complete = steps_done(run_dir) >= config.total_steps
     chunk.update(
@@ -245,16 +237,6 @@ def machine() -> dict:
         "load": os.getloadavg(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
-
-
-def _rate(run_dir: Path) -> float | None:
-    path = run_dir / "metrics.csv"
-    if not path.exists():
-        return None
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    rates = [float(r["env_steps_per_s"]) for r in rows[-20:] if r["env_steps_per_s"]]
-    return statistics.median(rates) if rates else None
 
 
 # ------------------------------------------------------------------------------------

@@ -95,6 +95,25 @@ def test_resume_continues_bit_for_bit(oval, tmp_path, options):
         }
 
 
+def test_a_deadline_stops_after_the_call_that_reaches_it(oval, tmp_path):
+    import time
+
+    from a4wd_jax.checkpoint import checkpoint_meta
+
+    config = tiny(oval, total_steps=128 * 3, checkpoint_every=100, eval_every=10**6)
+    trainer = train.Trainer(config)
+    # A deadline already past: the first compiled call runs, then a checkpoint.
+    train.train(config, tmp_path, progress=False, trainer=trainer, deadline=0.0)
+    assert len(_rows(tmp_path)) == 1
+    assert checkpoint_meta(tmp_path)["iteration"] == 1
+    # A deadline far ahead: the run goes to its end.
+    far = time.time() + 3600.0
+    train.train(config, tmp_path, resume=True, progress=False, trainer=trainer,
+                deadline=far)  # fmt: skip
+    assert len(_rows(tmp_path)) == 3
+    assert checkpoint_meta(tmp_path)["env_steps"] == 128 * 3
+
+
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(oval, tmp_path):
     config = tiny(oval, total_steps=128 * 6, checkpoint_every=1, eval_every=10**6)
 
