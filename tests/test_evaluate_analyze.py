@@ -113,7 +113,16 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
     ):
         assert key in report
     for run in report["runs"].values():
-        assert set(run) == {"lap", "gg_envelope", "phases", "turns", "groups", "wheels"}
+        assert set(run) == {
+            "lap",
+            "gg_envelope",
+            "phases",
+            "turns",
+            "groups",
+            "wheels",
+            "findings",
+        }
+        assert tuple(run["findings"]) == analysis.FINDING_KEYS
         assert set(run["phases"]) == set(analysis.PHASES)
         assert run["gg_envelope"]["area"] >= 0.0
     # Both sources drive the same lap: zero gain wherever a phase has samples.
