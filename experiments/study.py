@@ -555,20 +555,21 @@ def campaign_runs_table(runs: list[dict]) -> list[str]:
 
 
 def campaign_car_table(by_car: dict[str, list[dict]]) -> list[str]:
-    """Per car over seeds 0-2 (skid 0): median [min, max] (count of finite values)."""
+    """Per car over its complete runs of seeds 0-2 (skid 0): median [min, max] (count
+    of finite values)."""
     lines = [
         "| car | complete runs | best det. lap [s] | final det. lap [s] | "
         "first det. lap [M steps] | first sampled lap [M steps] |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for car, rs in by_car.items():
+    for car, runs in by_car.items():
+        rs = [r for r in runs if _complete(r)]
 
         def millions(key, rs=rs):
             return [r[key] / 1e6 if r[key] is not None else None for r in rs]
 
-        complete = sum(r["env_steps"] >= r["budget"] for r in rs)
         lines.append(
-            f"| {car} | {complete} of {len(CAMPAIGN_SEEDS)} | "
+            f"| {car} | {len(rs)} of {len(CAMPAIGN_SEEDS)} | "
             f"{_median_range([r['best_lap'] for r in rs])} | "
             f"{_median_range([r['final_lap'] for r in rs])} | "
             f"{_median_range(millions('first_det_steps'), '.1f')} | "
@@ -722,6 +723,15 @@ class Evidence:
     def median(self, car: str, *path) -> float:
         return _car_median(self.laps.get(car, []), path)
 
+    def complete(self, car: str) -> list[dict]:
+        """The car's runs that reached their budget: every median is over these (a
+        run still in progress would count as infinitely slow before it laps)."""
+        return [r for r in self.by_car.get(car, []) if _complete(r)]
+
+
+def _complete(r: dict) -> bool:
+    return r["env_steps"] >= r["budget"]
+
 
 def _verdict(ok: bool | None, final: bool = True) -> str:
     """The verdict word: provisional until the evidence is complete."""
@@ -736,7 +746,7 @@ def _known(*xs) -> bool:
 
 
 def finding_1(ev: Evidence) -> str:
-    act, pas = ev.by_car.get("active", []), ev.by_car.get("passive", [])
+    act, pas = ev.complete("active"), ev.complete("passive")
     ta = statistics.median([_lap_or_inf(r) for r in act]) if act else math.nan
     tp = statistics.median([_lap_or_inf(r) for r in pas]) if pas else math.nan
     ok = None if not (act and pas) or ta == tp == math.inf else ta < tp
@@ -799,7 +809,10 @@ def finding_4(ev: Evidence) -> str:
 
 def finding_5(ev: Evidence) -> str:
     parts, oks = [], []
-    for car, rs in ev.by_car.items():
+    for car in ev.by_car:
+        rs = ev.complete(car)
+        if not rs:
+            continue
         fs = statistics.median(_steps_or_inf(r["first_sampled_steps"]) for r in rs)
         fd = statistics.median(_steps_or_inf(r["first_det_steps"]) for r in rs)
         if fs == fd == math.inf:
@@ -818,11 +831,11 @@ def finding_5(ev: Evidence) -> str:
 
 
 def findings_lines(ev: Evidence) -> list[str]:
-    """The study's findings (1)-(5), each with our number and a verdict (provisional
-    until every seed's run is complete and, for (2)-(4), every seed's best lap is
-    analysed), and what they stand on."""
+    """The study's findings (1)-(5), each with our number (medians over the complete
+    runs) and a verdict (provisional until every seed's run is complete and, for
+    (2)-(4), every seed's best lap is analysed), and what they stand on."""
     return [
-        f"Evidence: {ev.basis(*ev.by_car)}.",
+        f"Evidence: {ev.basis(*ev.by_car)} (medians over the complete runs).",
         "",
         *(f(ev) for f in (finding_1, finding_2, finding_3, finding_4, finding_5)),
     ]
@@ -897,7 +910,8 @@ def campaign_evidence(runs: list[dict], dist: str, norm: bool) -> Evidence:
     by_car = {c: [r for r in main if r["car"] == c] for c in KINDS}
     by_car = {c: rs for c, rs in by_car.items() if rs}
     laps = {
-        c: [x for r in rs if (x := lap_analysis(r["dir"]))] for c, rs in by_car.items()
+        c: [x for r in rs if _complete(r) and (x := lap_analysis(r["dir"]))]
+        for c, rs in by_car.items()
     }
     return Evidence(by_car, laps)
 
@@ -972,7 +986,8 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         "",
         *campaign_runs_table(runs),
         "",
-        "### Per car (seeds 0-2, skid factor 0): median [min, max] (runs with a value)",
+        "### Per car (the complete runs of seeds 0-2, skid factor 0): median [min, max]"
+        " (runs with a value)",
         "",
         *campaign_car_table(ev.by_car),
         "",

@@ -218,11 +218,20 @@ def test_each_clause_of_a_finding_can_fail(study, line, active, passive):
 
 
 def test_verdicts_are_provisional_until_every_run_is_complete(study):
-    ev = _evidence(study, steps=50)  # the passive runs at half their budget
+    ev = _evidence(study)
+    ev.by_car["passive"][1]["env_steps"] = 50  # the seed without a lap: half-way
     lines = study.findings_lines(ev)
-    assert "passive 0 of 3 runs complete" in lines[0]
+    assert "passive 2 of 3 runs complete" in lines[0]
+    # Medians over the complete runs: passive (92, 93) -> 92.5, not (92, inf, 93).
+    assert "active 90.00 s, passive 92.50 s" in lines[2]
     assert "*provisionally confirmed*" in lines[2]
     assert "**" not in lines[2]
+    # No complete run of a car: nothing to compare.
+    for r in ev.by_car["passive"]:
+        r["env_steps"] = 50
+    lines = study.findings_lines(ev)
+    assert "**not measurable yet**" in lines[2]
+    assert "passive" not in lines[6].split(":")[1]  # (5) names only the active car
     # Two of three analysed active laps: (2)-(4) provisional, (1) and (5) not.
     full = _evidence(study)
     few = study.Evidence(full.by_car, {**full.laps, "active": full.laps["active"][:2]})
