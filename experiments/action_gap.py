@@ -33,7 +33,8 @@ import numpy as np
 
 def episode(env, act, key, steps: int):
     """One standing-start episode under ``act(state, key) -> action``: (telemetry,
-    metrics, alive), as `a4wd_jax.wrappers.run_episode` but with a key per step."""
+    metrics, alive, observations), as `a4wd_jax.wrappers.run_episode` but with a key
+    per step and the policy's inputs."""
 
     def body(carry, k):
         state, finished = carry
@@ -41,7 +42,7 @@ def episode(env, act, key, steps: int):
         nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(finished, b, a), nxt, state)
         alive = ~finished
         finished = finished | (nxt.done > 0)
-        return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive)
+        return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive, state.obs)
 
     reset_key, run_key = jax.random.split(key)
     state = env.reset(reset_key)
@@ -109,14 +110,15 @@ def report(run: Path, checkpoint: str, samples: int) -> None:
         n = samples if name == "sampled" else 1
         laps = []
         for i in range(n):
-            res = episode_result(env, *jax.device_get(run_ep(jax.random.PRNGKey(i))))
+            *out, obs_seen = jax.device_get(run_ep(jax.random.PRNGKey(i)))
+            res = episode_result(env, *out)
             s = res["summary"]
             done = (
                 f"{s['lap_time']:.2f} s" if s["finished"] else f"{s['distance']:.0f} m"
             )
             laps.append(done)
             if name == "deterministic":
-                obs = jax.device_get(_observations(env, act, steps))
+                obs = obs_seen[np.asarray(out[2], bool)]
         print(f"  {name:>13}: " + ", ".join(laps))
     if trainer.config.policy_dist in ("clipped_gaussian", "unclipped_gaussian"):
         g = gap_along(trainer, params, stats, obs)
@@ -129,23 +131,6 @@ def report(run: Path, checkpoint: str, samples: int) -> None:
             ("gap", "|clip(mean) - E[clip(u)]|"),
         ):
             print(f"    {text:>26}: " + "  ".join(f"{v:.3f}" for v in g[key]))
-
-
-def _observations(env, act, steps: int):
-    """The observations of the deterministic lap (the policy's inputs), [T, obs]."""
-
-    def body(carry, k):
-        state, finished = carry
-        nxt = env.step(state, act(state, k))
-        alive = ~finished
-        return (nxt, finished | (nxt.done > 0)), (state.obs, alive)
-
-    state = env.reset(jax.random.PRNGKey(0))
-    keys = jax.random.split(jax.random.PRNGKey(1), steps)
-    _, (obs, alive) = jax.jit(
-        lambda: jax.lax.scan(body, (state, jnp.asarray(False)), keys)
-    )()
-    return obs[np.asarray(alive)]
 
 
 def main(argv=None) -> int:
