@@ -225,34 +225,59 @@ def wrap(env: Env, num_envs: int) -> Wrapper:
     return AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))
 
 
-def run_episode(env: Env, act, key: jax.Array, max_steps: int | None = None):
-    """One episode of a single (unbatched) env under a policy, in one ``lax.scan``.
+def scan_episode(env: Env, act, key: jax.Array, steps: int, record, act_key=None):
+    """One episode of a single (unbatched) env in one ``lax.scan`` of ``steps``.
 
-    The scan runs ``max_steps`` (default ``env.episode_length``) steps; after the step
-    that ends the episode the state is held, and ``alive`` marks the steps that count.
+    After the step that ends the episode the state is held, and ``alive`` marks the
+    steps that count.
 
     Args:
       env: the env of one car (no auto-reset).
-      act: ``state -> action``, e.g. a deterministic policy or a scripted driver.
+      act: ``(state, key) -> action``; ``key`` is one of ``steps`` keys split from
+        ``act_key`` (a sampling policy), or None where ``act_key`` is None.
       key: reset key.
-      max_steps: static scan length.
+      steps: static scan length.
+      record: ``(state, next_state) -> pytree`` kept per step (the state the action
+        was taken in, and the state after the step).
+
+    Returns:
+      (records stacked over the steps ([T, ...]), alive: [T] bool, True up to and
+      including the last step).
+    """
+
+    def body(carry, k):
+        state, finished = carry
+        nxt = env.step(state, act(state, k))
+        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(finished, b, a), nxt, state)
+        alive = ~finished
+        finished = finished | (nxt.done > 0)
+        return (nxt, finished), (record(state, nxt), alive)
+
+    keys = None if act_key is None else jax.random.split(act_key, steps)
+    carry = (env.reset(key), jnp.asarray(False))
+    _, (records, alive) = jax.lax.scan(body, carry, keys, length=steps)
+    return records, alive
+
+
+def run_episode(env: Env, act, key: jax.Array, max_steps: int | None = None):
+    """One episode of a single env under a deterministic ``act: state -> action``
+    (a policy's mode, a scripted driver): :func:`scan_episode` keeping the
+    telemetry and the metrics.
+
+    Args:
+      key: reset key. max_steps: static scan length (default
+        ``env.episode_length``).
 
     Returns:
       (telemetry, metrics, alive): ``info["telemetry"]`` and ``metrics`` stacked over
       the steps ([T, ...]) and [T] bool, True up to and including the last step.
     """
     n = env.episode_length if max_steps is None else max_steps
-
-    def body(carry, _):
-        state, finished = carry
-        nxt = env.step(state, act(state))
-        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(finished, b, a), nxt, state)
-        alive = ~finished
-        finished = finished | (nxt.done > 0)
-        return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive)
-
-    state = env.reset(key)
-    _, (telemetry, metrics, alive) = jax.lax.scan(
-        body, (state, jnp.asarray(False)), None, length=n
+    (telemetry, metrics), alive = scan_episode(
+        env,
+        lambda state, _: act(state),
+        key,
+        n,
+        lambda _, nxt: (nxt.info["telemetry"], nxt.metrics),
     )
     return telemetry, metrics, alive

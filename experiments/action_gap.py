@@ -30,25 +30,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from a4wd_jax import wrappers
+
 
 def episode(env, act, key, steps: int):
     """One standing-start episode under ``act(state, key) -> action``: (telemetry,
-    metrics, alive, observations), as `a4wd_jax.wrappers.run_episode` but with a key
+    metrics, alive, observations) by `a4wd_jax.wrappers.scan_episode`, with a key
     per step and the policy's inputs."""
-
-    def body(carry, k):
-        state, finished = carry
-        nxt = env.step(state, act(state, k))
-        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(finished, b, a), nxt, state)
-        alive = ~finished
-        finished = finished | (nxt.done > 0)
-        return (nxt, finished), (nxt.info["telemetry"], nxt.metrics, alive, state.obs)
-
     reset_key, run_key = jax.random.split(key)
-    state = env.reset(reset_key)
-    carry = (state, jnp.asarray(False))
-    _, out = jax.lax.scan(body, carry, jax.random.split(run_key, steps))
-    return out
+    (telemetry, metrics, obs), alive = wrappers.scan_episode(
+        env,
+        act,
+        reset_key,
+        steps,
+        lambda state, nxt: (nxt.info["telemetry"], nxt.metrics, state.obs),
+        act_key=run_key,
+    )
+    return telemetry, metrics, alive, obs
 
 
 def drivers(trainer, params, stats):

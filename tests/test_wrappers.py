@@ -180,3 +180,31 @@ def test_auto_reset_capacity_does_not_change_the_states():
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
         else:
             np.testing.assert_array_equal(a, b)
+
+
+def test_scan_episode_hands_each_step_its_key_and_holds_after_the_end():
+    """A 5-step time limit in an 8-step scan: the steps after the end hold the last
+    state and are not alive; step i acts on the i-th of ``split(act_key, 8)``
+    (checked against stepping by hand); ``record`` sees the state the action was
+    taken in."""
+    env = E.make_env(start="standing", time_limit=0.25)
+    act_key = jax.random.PRNGKey(7)
+
+    def act(state, key):
+        return jax.random.uniform(key, (5,), minval=-1.0)
+
+    (obs, s), alive = jax.jit(
+        lambda k: W.scan_episode(
+            env, act, k, 8, lambda st, nxt: (st.obs, nxt.pipeline_state.s), act_key
+        )
+    )(jax.random.PRNGKey(0))
+    assert np.asarray(alive).tolist() == [True] * 5 + [False] * 3
+    s = np.asarray(s)
+    assert np.all(s[5:] == s[4])
+    state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for i, key in enumerate(jax.random.split(act_key, 8)[:5]):
+        # (jitted in the scan, by hand apart: equal to float32 rounding)
+        np.testing.assert_allclose(obs[i], state.obs, rtol=1e-5, atol=1e-9)
+        state = step(state, act(state, key))
+        np.testing.assert_allclose(s[i], float(state.pipeline_state.s), rtol=1e-6)
