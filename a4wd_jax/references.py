@@ -501,14 +501,95 @@ class Envelope:
         return self.v, self.a_y, self.a_x_max, self.a_x_min
 
 
+def _lateral_trim(trim: _Trim, v: float):
+    """The lateral limit at speed v with a_t free (:data:`_LATERAL_FLOOR`): coasting,
+    drag and rolling resistance slow the car for nothing and leave the tyres' grip to
+    cornering (at 55 m/s 3 % more a_n than at a_t >= 0, at a_t = -2.7 m/s^2 for the
+    active car)."""
+    straight = _best(
+        trim, v, "max", 0.0, [trim.start(v, 0.0, "max", s) for s in (1.0, 0.4, 0.1)]
+    )
+    if straight is None:
+        raise RuntimeError(f"{trim.name}: no straight-line trim at {v} m/s")
+    guess = 9.81 * 1.5
+    guesses = [guess, 0.5 * guess, min(guess, 0.2 * v * v), min(guess, 0.05 * v * v)]
+    starts = [trim.start(v, g, "lat") for g in guesses]
+    lat = _best(trim, v, "lat", _LATERAL_FLOOR, starts)
+    if lat is None:
+        raise RuntimeError(f"{trim.name}: no lateral trim at {v} m/s")
+    return lat
+
+
+def _longitudinal_row(trim: _Trim, v: float, mode: str, fraction, lat):
+    """[nf] the largest (``mode`` "max") or most negative ("min") a_t at each lateral
+    fraction of ``lat``'s limit, each trim started from its neighbour's answer;
+    ``nan`` where no start solved (filled by :func:`compute_envelope`).
+
+    Returns:
+      (row, the :class:`TrimPoint` of each solved fraction).
+    """
+    nf = len(fraction)
+    row = np.zeros(nf)
+    points = []
+    prev = None
+    for j in range(nf - 1, -1, -1) if mode == "max" else range(nf):
+        a_n = fraction[j] * lat[1][7]
+        starts = [trim.start(v, a_n, mode), trim.start(v, a_n, mode, 0.4)]
+        starts.append(lat[1].copy())
+        starts[2][7] = a_n
+        if prev is not None:
+            p = prev.copy()
+            p[7] = a_n
+            starts.insert(0, p)
+        best = _best(trim, v, mode, a_n, starts)
+        if best is None:
+            extra = [trim.start(v, a_n, mode, c) for c in (0.1, 2.0)]
+            best = _best(trim, v, mode, a_n, extra)
+        if best is None:
+            if j == nf - 1:
+                best = lat  # the lateral limit itself
+            else:  # filled from the neighbouring fractions below
+                row[j] = np.nan
+                continue
+        prev = best[1]
+        row[j] = best[2][0]
+        points.append(_point(trim.name, v, best))
+    return row, points
+
+
+def _envelope_row(trim: _Trim, v: float, fraction):
+    """One speed's row of the envelope: (a_y_max, a_x_max row, a_x_min row, points).
+
+    It depends on nothing but the car, ``v`` and ``fraction``: rows trimmed apart
+    and put together equal a grid trimmed at once (:func:`compute_envelope`'s
+    ``reuse``).
+    """
+    lat = _lateral_trim(trim, v)
+    hi, hi_points = _longitudinal_row(trim, v, "max", fraction, lat)
+    lo, lo_points = _longitudinal_row(trim, v, "min", fraction, lat)
+    for row in (hi, lo):  # a point no start solved: between its neighbours
+        bad = np.isnan(row)
+        if bad.any():
+            row[bad] = np.interp(fraction[bad], fraction[~bad], row[~bad])
+    return lat[1][7], hi, lo, [_point(trim.name, v, lat), *hi_points, *lo_points]
+
+
 def compute_envelope(
     name: str,
     speeds=SPEEDS,
     n_lateral: int = N_LATERAL,
     params=None,
     keep_points: bool = False,
+    reuse: Envelope | None = None,
 ):
     """Trim the car ``name`` on a (speed, lateral fraction) grid.
+
+    Args:
+      reuse: an envelope of the same car, parameters and :data:`ENVELOPE_VERSION`
+        with the same lateral fractions (another speed grid): its rows at speeds of
+        this grid are copied instead of trimmed (:func:`_envelope_row`; the caller
+        vouches for the match, as :func:`envelope` does by the file's key). Not
+        with ``keep_points``.
 
     Returns:
       The :class:`Envelope` (and the list of :class:`TrimPoint` if ``keep_points``).
@@ -517,64 +598,30 @@ def compute_envelope(
     u = np.linspace(0.0, 1.0, n_lateral)
     fraction = 1.0 - (1.0 - u) ** 2  # denser towards the lateral limit
     speeds = np.asarray(speeds, float)
+    if reuse is not None and (
+        keep_points
+        or reuse.car != name
+        or not np.array_equal(np.asarray(reuse.fraction), fraction)
+    ):
+        raise ValueError(
+            f"compute_envelope({name!r}): reuse= needs the same car and "
+            f"{n_lateral} lateral fractions, without keep_points"
+        )
+    old = {} if reuse is None else {float(v): i for i, v in enumerate(reuse.v)}
     nv, nf = len(speeds), len(fraction)
     a_y_max = np.zeros(nv)
     a_x = {"max": np.zeros((nv, nf)), "min": np.zeros((nv, nf))}
     points = []
     for i, v in enumerate(speeds):
-        straight = _best(
-            trim, v, "max", 0.0, [trim.start(v, 0.0, "max", s) for s in (1.0, 0.4, 0.1)]
+        if float(v) in old:
+            k = old[float(v)]
+            a_y_max[i] = reuse.a_y_max[k]
+            a_x["max"][i], a_x["min"][i] = reuse.a_x_max[k], reuse.a_x_min[k]
+            continue
+        a_y_max[i], a_x["max"][i], a_x["min"][i], row_points = _envelope_row(
+            trim, float(v), fraction
         )
-        if straight is None:
-            raise RuntimeError(f"{name}: no straight-line trim at {v} m/s")
-        # The lateral limit with a_t free: coasting, drag and rolling resistance slow
-        # the car for nothing and leave the tyres' grip to cornering (at 55 m/s 3 %
-        # more a_n than at a_t >= 0, at a_t = -2.7 m/s^2 for the active car).
-        floor = _LATERAL_FLOOR
-        guess = 9.81 * 1.5
-        guesses = [
-            guess,
-            0.5 * guess,
-            min(guess, 0.2 * v * v),
-            min(guess, 0.05 * v * v),
-        ]
-        lat = _best(trim, v, "lat", floor, [trim.start(v, g, "lat") for g in guesses])
-        if lat is None:
-            raise RuntimeError(f"{name}: no lateral trim at {v} m/s")
-        a_y_max[i] = lat[1][7]
-        points.append(_point(name, v, lat))
-        for mode in ("max", "min"):
-            prev = None
-            for j in range(nf - 1, -1, -1) if mode == "max" else range(nf):
-                a_n = fraction[j] * a_y_max[i]
-                starts = [
-                    trim.start(v, a_n, mode),
-                    trim.start(v, a_n, mode, 0.4),
-                    lat[1].copy(),
-                ]
-                starts[2][7] = a_n
-                if prev is not None:
-                    p = prev.copy()
-                    p[7] = a_n
-                    starts.insert(0, p)
-                best = _best(trim, v, mode, a_n, starts)
-                if best is None:
-                    extra = [trim.start(v, a_n, mode, c) for c in (0.1, 2.0)]
-                    best = _best(trim, v, mode, a_n, extra)
-                if best is None:
-                    if j == nf - 1:
-                        best = lat  # the lateral limit itself
-                    else:  # filled from the neighbouring fractions below
-                        a_x[mode][i, j] = np.nan
-                        continue
-                prev = best[1]
-                a_x[mode][i, j] = best[2][0]
-                points.append(_point(name, v, best))
-    for table in a_x.values():  # a point no start solved: between its neighbours
-        for row in table:
-            bad = np.isnan(row)
-            if bad.any():
-                row[bad] = np.interp(fraction[bad], fraction[~bad], row[~bad])
+        points += row_points
     env = Envelope(
         car=name,
         v=speeds,
@@ -625,10 +672,23 @@ def top_speed(
 # Passive car: extra grid speeds in each gear, as fractions of the speed where the
 # engine reaches its limiter in that gear (wheels rolling): the engine map's kinks at
 # 7000 and 8000 rpm of the 8500 rpm limiter (the torque's slope triples at 8000) as
-# the wheels' slip (about 5 % at full throttle in the low gears) moves them, 8000 rpm
-# rolling, and both sides of the jump at the limiter (the gearbox shifts up there,
-# 2-4 % of speed below the rolling figure as the slip moves it; densely).
-_PASSIVE_KNOTS = (0.82, 0.90, 8.0 / 8.5, 0.96, 0.97, 0.975, 0.98, 0.985, 1.01)
+# the wheels' slip moves them (the 8000 rpm kink at 0.90 for 4.6 % slip, 0.915 for
+# 3 %, the first gear's at full throttle, 0.93 for 1.2 %, the third gear's, and
+# 8.0 / 8.5 rolling), and both sides of the jump at the limiter (the gearbox shifts
+# up there, 2-4 % of speed below the rolling figure as the slip moves it; densely).
+_PASSIVE_KNOTS = (
+    0.82,
+    0.90,
+    0.915,
+    0.93,
+    8.0 / 8.5,
+    0.96,
+    0.97,
+    0.975,
+    0.98,
+    0.985,
+    1.01,
+)
 
 
 def speed_grid(name: str, params=None) -> tuple[float, ...]:
@@ -638,7 +698,10 @@ def speed_grid(name: str, params=None) -> tuple[float, ...]:
 
     The table is linear in speed between grid speeds; with :data:`SPEEDS` alone the
     passive car's laps accelerated up to 7.9 % beyond it between 20 and 34 m/s
-    (gear changes), the electric cars' laps stay within 1.7 %.
+    (gear changes), the electric cars' laps stay within 1.7 %. Without the knots at
+    0.915 and 0.93 the table's driving limit lay 1.0 % below a direct trim at
+    23.73 m/s (first gear, 8050 rpm) and 0.6 % at 32.41 m/s (second gear), and a
+    committed lap's quasi-steady sample 3.3 % beyond the table.
     """
     if name != "passive":
         return SPEEDS
@@ -712,7 +775,8 @@ def envelope(
 
     Looked up in the package's shipped tables (:data:`SHIPPED_DIR`, the default
     grid of the three cars, written by ``experiments/envelope_figure.py``), then in
-    :func:`cache_dir`, else trimmed and written there. The key covers every parameter
+    :func:`cache_dir`, else trimmed (only the speeds a table of the same car and
+    parameters on another grid lacks) and written there. The key covers every parameter
     leaf, the grid and :data:`ENVELOPE_VERSION`, so a changed car or grid recomputes
     instead of reading a stale file. ``speeds`` defaults to :func:`speed_grid`.
     """
@@ -723,14 +787,40 @@ def envelope(
     file = envelope_file(name, key)
     found = [d / file for d in (SHIPPED_DIR, cache_dir()) if (d / file).exists()]
     if disk and found:
-        d = np.load(found[0])
-        env = Envelope(car=name, **{k: d[k] for k in d.files})
+        env = _load_envelope(name, found[0])
     else:
-        env = compute_envelope(name, speeds, n_lateral, params)
+        reuse = _reusable_envelope(name, params, n_lateral, speeds) if disk else None
+        env = compute_envelope(name, speeds, n_lateral, params, reuse=reuse)
         if disk:
             save_envelope(env, cache_dir() / file)
     _MEMORY[key] = env
     return env
+
+
+def _load_envelope(name: str, path) -> Envelope:
+    d = np.load(path)
+    return Envelope(car=name, **{k: d[k] for k in d.files})
+
+
+def _reusable_envelope(name, params, n_lateral, speeds) -> Envelope | None:
+    """A table on disk of the same car, parameters and version on another speed
+    grid (its file's key recomputed from its own grid matches), sharing the most
+    speeds with ``speeds``: a new grid trims only its new speeds."""
+    best, shared = None, 0
+    for d in (SHIPPED_DIR, cache_dir()):
+        for path in sorted(d.glob(f"envelope-{name}-*.npz")):
+            try:
+                env = _load_envelope(name, path)
+            except (OSError, ValueError, KeyError):
+                continue  # unreadable: trimmed afresh instead
+            grid = tuple(float(v) for v in env.v)
+            own = params_key(name, params, speeds=grid, n_lateral=len(env.fraction))
+            n = len(set(grid) & {float(v) for v in speeds})
+            ok = path.name == envelope_file(name, own)
+            ok = ok and len(env.fraction) == n_lateral
+            if ok and n > shared:
+                best, shared = env, n
+    return best
 
 
 # -- holding a trimmed point in simulation ------------------------------------------

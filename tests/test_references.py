@@ -153,3 +153,43 @@ def test_standing_start_and_cache_key(tmp_path, monkeypatch, active):
     changed = cars.make("active").replace(mass=jnp.float32(1200.0))
     assert references.params_key("active", changed) != k1
     assert references.params_key("active", speeds=(1.0,)) != k1
+
+
+def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
+    """Rows are independent: the fixture's rows at 10 and 30 m/s plus a row trimmed
+    at 20 equal the grid (20, 30) trimmed at once; :func:`references.envelope`
+    finds the old table by its key and trims only the new speed."""
+    full = references.compute_envelope("active", speeds=[20.0, 30.0], n_lateral=3)
+    merged = references.compute_envelope(
+        "active", speeds=[20.0, 30.0], n_lateral=3, reuse=active[0]
+    )
+    for a, b in zip(full.arrays(), merged.arrays(), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    shipped, cache = tmp_path / "shipped", tmp_path / "cache"
+    shipped.mkdir()
+    monkeypatch.setattr(references, "SHIPPED_DIR", shipped)
+    monkeypatch.setenv("A4WD_CACHE", str(cache))
+    monkeypatch.setattr(references, "_MEMORY", {})
+    old = active[0]
+    key = references.params_key(
+        "active", speeds=tuple(float(v) for v in old.v), n_lateral=3
+    )
+    references.save_envelope(old, shipped / references.envelope_file("active", key))
+    # A table whose name does not match its grid's key is never reused.
+    references.save_envelope(
+        full, shipped / references.envelope_file("active", "0123456789abcdef")
+    )
+    trimmed = []
+    row = references._envelope_row
+    monkeypatch.setattr(
+        references,
+        "_envelope_row",
+        lambda trim, v, fraction: trimmed.append(v) or row(trim, v, fraction),
+    )
+    env = references.envelope("active", speeds=(20.0, 30.0, 60.0), n_lateral=3)
+    assert trimmed == [20.0]
+    np.testing.assert_array_equal(env.a_x_max[0], full.a_x_max[0])
+    np.testing.assert_array_equal(env.a_x_max[1:], old.a_x_max[1:])
+    with pytest.raises(ValueError, match="lateral fractions"):
+        references.compute_envelope("active", speeds=[20.0], n_lateral=4, reuse=old)
