@@ -51,6 +51,8 @@ from __future__ import annotations
 import hashlib
 import os
 import pathlib
+import re
+import tempfile
 from dataclasses import dataclass
 
 import jax
@@ -748,20 +750,26 @@ def envelope_file(name: str, key: str) -> str:
 
 
 def save_envelope(env: Envelope, path) -> None:
-    """Write ``env`` to ``path`` atomically (a temporary file, then a rename)."""
+    """Write ``env`` to ``path`` atomically: a temporary file of this writer's own
+    (hidden, so that no reader's glob sees it half written), then a rename."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        v=env.v,
-        fraction=env.fraction,
-        a_y_max=env.a_y_max,
-        a_y=env.a_y,
-        a_x_max=env.a_x_max,
-        a_x_min=env.a_x_min,
-    )
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(
+                f,
+                v=env.v,
+                fraction=env.fraction,
+                a_y_max=env.a_y_max,
+                a_y=env.a_y,
+                a_x_max=env.a_x_max,
+                a_x_min=env.a_x_min,
+            )
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def envelope(
@@ -780,7 +788,8 @@ def envelope(
     leaf, the grid and :data:`ENVELOPE_VERSION`, so a changed car or grid recomputes
     instead of reading a stale file. ``speeds`` defaults to :func:`speed_grid`.
     """
-    speeds = speed_grid(name, params) if speeds is None else tuple(speeds)
+    speeds = speed_grid(name, params) if speeds is None else speeds
+    speeds = tuple(float(v) for v in speeds)  # the key's spelling of the grid
     key = params_key(name, params, speeds=tuple(speeds), n_lateral=n_lateral)
     if key in _MEMORY:
         return _MEMORY[key]
@@ -798,26 +807,31 @@ def envelope(
 
 
 def _load_envelope(name: str, path) -> Envelope:
-    d = np.load(path)
-    return Envelope(car=name, **{k: d[k] for k in d.files})
+    with np.load(path) as d:
+        return Envelope(car=name, **{k: d[k] for k in d.files})
 
 
 def _reusable_envelope(name, params, n_lateral, speeds) -> Envelope | None:
-    """A table on disk of the same car, parameters and version on another speed
-    grid (its file's key recomputed from its own grid matches), sharing the most
-    speeds with ``speeds``: a new grid trims only its new speeds."""
+    """A table on disk of the same car, parameters, version and lateral fractions on
+    another speed grid (its file's key recomputed from its own grid matches),
+    sharing the most speeds with ``speeds``: a new grid trims only its new speeds.
+    Files that do not read as a table are passed over."""
+    fraction = 1.0 - (1.0 - np.linspace(0.0, 1.0, n_lateral)) ** 2
+    pattern = re.compile(rf"envelope-{re.escape(name)}-[0-9a-f]{{16}}\.npz")
     best, shared = None, 0
     for d in (SHIPPED_DIR, cache_dir()):
         for path in sorted(d.glob(f"envelope-{name}-*.npz")):
+            if not pattern.fullmatch(path.name):
+                continue
             try:
                 env = _load_envelope(name, path)
-            except (OSError, ValueError, KeyError):
-                continue  # unreadable: trimmed afresh instead
+            except Exception:  # noqa: BLE001 - truncated, empty or foreign: skip
+                continue
             grid = tuple(float(v) for v in env.v)
             own = params_key(name, params, speeds=grid, n_lateral=len(env.fraction))
-            n = len(set(grid) & {float(v) for v in speeds})
+            n = len(set(grid) & set(speeds))
             ok = path.name == envelope_file(name, own)
-            ok = ok and len(env.fraction) == n_lateral
+            ok = ok and np.array_equal(np.asarray(env.fraction), fraction)
             if ok and n > shared:
                 best, shared = env, n
     return best

@@ -178,7 +178,8 @@ def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
     references.save_envelope(old, shipped / references.envelope_file("active", key))
     # A table whose name does not match its grid's key is never reused.
     references.save_envelope(
-        full, shipped / references.envelope_file("active", "0123456789abcdef")
+        full,
+        shipped / references.envelope_file("active", "0" * 16),  # sorts first
     )
     trimmed = []
     row = references._envelope_row
@@ -193,3 +194,12 @@ def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
     np.testing.assert_array_equal(env.a_x_max[1:], old.a_x_max[1:])
     with pytest.raises(ValueError, match="lateral fractions"):
         references.compute_envelope("active", speeds=[20.0], n_lateral=4, reuse=old)
+    # A truncated table (a writer killed mid-write) is passed over, not fatal.
+    (cache / references.envelope_file("active", "f" * 16)).write_bytes(b"PK\x03")
+    monkeypatch.setattr(references, "_MEMORY", {})
+    trimmed.clear()
+    # (20, 30) is not on disk under its key; the cached (20, 30, 60) holds both rows
+    # (an int speed keys as its float).
+    env = references.envelope("active", speeds=(20, 30.0), n_lateral=3)
+    assert trimmed == [] and not list(cache.glob(".*"))
+    np.testing.assert_array_equal(env.a_x_min, full.a_x_min)
