@@ -775,12 +775,25 @@ def resume_config(args) -> tuple[rundir.RunDir, TrainConfig]:
     return run, config
 
 
+def _interrupted_early(run: rundir.RunDir | None) -> int:
+    """Ctrl-C before the training loop: say what is on disk; exit status 130."""
+    if run is not None and run.has_checkpoint():
+        hint = f"its last checkpoint is unchanged: continue with --resume {run.path}"
+    elif run is not None and run.exists():
+        hint = f"{run.path} has no checkpoint yet: start again with --overwrite"
+    else:
+        hint = "nothing was written"
+    print(f"\ninterrupted before training started; {hint}", file=sys.stderr)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     command = [sys.argv[0], *(sys.argv[1:] if argv is None else argv)]
     xla_cache.enable()
     from a4wd_jax.track import TrackError
 
+    run = None
     try:
         if args.distributed:
             jax.distributed.initialize()
@@ -804,6 +817,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, KeyError, OSError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Only before the training loop (set-up, the first compile): the loop itself
+        # turns Ctrl-C into a checkpoint and a normal return.
+        return _interrupted_early(run)
     print(f"done: {int(ts.env_steps)} env steps, run directory {run.path}")
     return 0
 

@@ -267,6 +267,29 @@ def test_bad_command_lines_are_one_line_errors(tmp_path, capsys, args, message):
     assert not (tmp_path / "run").exists()  # nothing written for a refused run
 
 
+@pytest.mark.parametrize("created", [False, True], ids=["before", "after create"])
+def test_ctrl_c_before_the_loop_says_what_is_on_disk(
+    tmp_path, capsys, monkeypatch, created
+):
+    """Ctrl-C in the set-up or the first compile (before the loop's own handler):
+    exit status 130 and one line that says how to go on, no traceback."""
+
+    def interrupted(config, path, **kwargs):
+        if created:
+            rundir.RunDir(path).create(config)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "train", interrupted)
+    out = tmp_path / "run"
+    assert train.main(["--preset", "tiny", "--out", str(out), "--no-progress"]) == 130
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("interrupted before training started")
+    if created:
+        assert f"{out} has no checkpoint yet: start again with --overwrite" in err
+    else:
+        assert err.endswith("nothing was written") and not out.exists()
+
+
 @pytest.mark.parametrize(
     "args, message",
     [(["--envs", "abc"], "invalid int value: 'abc'"), (["--car", "bus"], "'bus'")],
