@@ -576,6 +576,11 @@ def _envelope_row(trim: _Trim, v: float, fraction):
     return lat[1][7], hi, lo, [_point(trim.name, v, lat), *hi_points, *lo_points]
 
 
+def lateral_fractions(n_lateral: int) -> np.ndarray:
+    """[n] the grid's columns, a_y / a_y,max(v): denser towards the lateral limit."""
+    return 1.0 - (1.0 - np.linspace(0.0, 1.0, n_lateral)) ** 2
+
+
 def compute_envelope(
     name: str,
     speeds=SPEEDS,
@@ -597,8 +602,7 @@ def compute_envelope(
       The :class:`Envelope` (and the list of :class:`TrimPoint` if ``keep_points``).
     """
     trim = _trim_for(name, params)
-    u = np.linspace(0.0, 1.0, n_lateral)
-    fraction = 1.0 - (1.0 - u) ** 2  # denser towards the lateral limit
+    fraction = lateral_fractions(n_lateral)
     speeds = np.asarray(speeds, float)
     if reuse is not None and (
         keep_points
@@ -816,7 +820,7 @@ def _reusable_envelope(name, params, n_lateral, speeds) -> Envelope | None:
     another speed grid (its file's key recomputed from its own grid matches),
     sharing the most speeds with ``speeds``: a new grid trims only its new speeds.
     Files that do not read as a table are passed over."""
-    fraction = 1.0 - (1.0 - np.linspace(0.0, 1.0, n_lateral)) ** 2
+    fraction = lateral_fractions(n_lateral)
     pattern = re.compile(rf"envelope-{re.escape(name)}-[0-9a-f]{{16}}\.npz")
     best, shared = None, 0
     for d in (SHIPPED_DIR, cache_dir()):
