@@ -1056,6 +1056,7 @@ def qss_telemetry(name: str, line=None, env: Envelope | None = None) -> dict:
 JERK_QUASI_STEADY = 10.0  # [m/s^3] a sample is quasi-steady below this jerk
 YAW_ACCEL_QUASI_STEADY = 1.0  # [rad/s^2]
 WHEEL_ACCEL_QUASI_STEADY = 2.0  # [m/s^2] rim acceleration less the body's
+SIDESLIP_QUASI_STEADY = 2.0  # [m/s^2] speed times the body slip's rate
 V_MIN_CHECK = 5.0  # [m/s] slower samples are not checked (slip regularisation)
 
 
@@ -1111,6 +1112,7 @@ def quasi_steady(
     jerk: float = JERK_QUASI_STEADY,
     yaw_accel: float = YAW_ACCEL_QUASI_STEADY,
     wheel_accel: float = WHEEL_ACCEL_QUASI_STEADY,
+    sideslip: float = SIDESLIP_QUASI_STEADY,
 ) -> np.ndarray:
     """[T] bool: the samples where the trim's conditions nearly hold.
 
@@ -1123,7 +1125,12 @@ def quasi_steady(
       wheel_accel`` (the trim's slips are constant): a wheel that spins down hands
       its rotational energy to the road, so ``a_t`` can exceed the steady limit by
       ``I |d omega/dt| / (R m)`` for a moment (0.15 g for all four wheels losing a
-      slip of 0.04 in one agent step at 50 m/s).
+      slip of 0.04 in one agent step at 50 m/s);
+    * the body slip ``beta = atan2(vy, vx)`` nearly constant, ``|v d beta/dt| <
+      sideslip``: the trim's path turns with the body (``a_n = v r``); at a spin's
+      onset the body yaws faster than the path and ``v d beta/dt`` is the part of
+      ``a_n`` that the yaw rate does not explain (13.8 m/s^2 in the sample that
+      first failed the check, while its yaw acceleration stayed below 1 rad/s^2).
     """
     t = np.asarray(telemetry["time"], float)
     if t.size < 3:
@@ -1134,6 +1141,10 @@ def quasi_steady(
     )
     ok = (np.abs(_rate(a_t, t)) < jerk) & (np.abs(_rate(a_n, t)) < jerk)
     ok &= np.abs(_rate(telemetry["yaw_rate"], t)) < yaw_accel
+    beta = np.arctan2(
+        np.asarray(telemetry["vy"], float), np.asarray(telemetry["vx"], float)
+    )
+    ok &= np.abs(speed * _rate(beta, t)) < sideslip
     if "wheel_speed" in telemetry:
         rim = _rate(telemetry["wheel_speed"], t)  # [T, 4] m/s^2
         body = _rate(speed, t)

@@ -221,6 +221,14 @@ def test_quasi_steady_keeps_steady_samples_and_drops_transients():
     spin = dict(lap, wheel_speed=lap["wheel_speed"].copy())
     spin["wheel_speed"][10:, 0] -= 0.15 * np.arange(30)
     assert not references.quasi_steady(spin)[11:-1].any()
+    # A spin's onset: the body slip grows by 0.01 rad per 0.05 s step, so the path
+    # turns 0.2 rad/s slower than the body: v d(beta)/dt = 30 * 0.2 = 6 m/s^2 at
+    # the start, over 2 m/s^2 (yaw rate, jerk and wheels stay steady).
+    drift = dict(lap, vx=lap["vx"].copy(), vy=lap["vy"].copy())
+    beta = np.where(np.arange(40) >= 20, 0.01 * (np.arange(40) - 20), 0.0)
+    drift["vx"], drift["vy"] = lap["vx"] * np.cos(beta), lap["vx"] * np.sin(beta)
+    keep = references.quasi_steady(drift)
+    assert keep[1:19].all() and not keep[20:-1].any()
 
 
 _RESULTS = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "results"
@@ -241,5 +249,7 @@ def test_committed_laps_lie_inside_their_cars_envelopes(path):
 
     tel, car = analysis.load_telemetry(path)
     check = references.lap_outside_envelope(references.envelope(car), tel)
-    assert check["checked"] > 50
+    # Not vacuous: at least 25 quasi-steady samples (1.25 s). The agents' laps are
+    # jerky: the active seed-2 lap keeps 41 of its 1,800 samples.
+    assert check["checked"] >= 25
     assert check["outside"] == 0, check
