@@ -815,6 +815,16 @@ def _load_envelope(name: str, path) -> Envelope:
         return Envelope(car=name, **{k: d[k] for k in d.files})
 
 
+def shipped_envelope(name: str, params=None) -> Envelope | None:
+    """The package's shipped table (:data:`SHIPPED_DIR`) of car ``name`` with
+    ``params`` on the default grid, or ``None`` where none is shipped; never trims
+    (``experiments/envelope_figure.py`` ships the tables)."""
+    speeds = tuple(float(v) for v in speed_grid(name, params))
+    key = params_key(name, params, speeds=speeds, n_lateral=N_LATERAL)
+    path = SHIPPED_DIR / envelope_file(name, key)
+    return _load_envelope(name, path) if path.exists() else None
+
+
 def _reusable_envelope(name, params, n_lateral, speeds) -> Envelope | None:
     """A table on disk of the same car, parameters, version and lateral fractions on
     another speed grid (its file's key recomputed from its own grid matches),

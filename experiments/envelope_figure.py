@@ -4,7 +4,8 @@
 
 Trims each car's envelope from its own model (a4wd_jax.references; cached under
 $A4WD_CACHE or ~/.cache/a4wd_jax by the car's parameters), ships the tables with the
-package (a4wd_jax/data/envelope-CAR-HASH.npz, read before the cache), plots the g-g
+package (a4wd_jax/data/envelope-CAR-HASH.npz, read before the cache; at the tyre skid
+factors 0 and 0.3, the campaign's two, SPEC §3), plots the g-g
 diagrams at a few speeds with the three cars overlaid, and prints the checks (lateral
 limit at 30 m/s, top speeds) and the QSS standing-start and flying laps on the race
 line.
@@ -19,28 +20,39 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from a4wd_jax import raceline, references, track  # noqa: E402
+from a4wd_jax import cars, raceline, references, track  # noqa: E402
 
 G = 9.80665
 CARS = {"active": "C0", "fixed_split": "C2", "passive": "C1"}
 SHOW = (5.0, 20.0, 40.0, 60.0, 80.0)
+SKID_FACTORS = (0.0, 0.3)  # SPEC §3: "pro" (the default) and "semi-pro"
+
+
+def ship(name: str, skid_factors=SKID_FACTORS) -> dict:
+    """Trim (or read) car ``name``'s envelope at each skid factor and ship the tables
+    with the package, so that a fresh clone need not trim them; older tables of the
+    car are removed. Returns {skid factor: envelope}."""
+    envs, files = {}, set()
+    for skid in skid_factors:
+        params = cars.make(name, skid_factor=skid)
+        t0 = time.time()
+        envs[skid] = references.envelope(name, params=params)
+        print(f"{name} (skid factor {skid}): envelope in {time.time() - t0:.0f} s")
+        speeds = tuple(float(v) for v in references.speed_grid(name, params))
+        key = references.params_key(
+            name, params, speeds=speeds, n_lateral=references.N_LATERAL
+        )
+        shipped = references.SHIPPED_DIR / references.envelope_file(name, key)
+        references.save_envelope(envs[skid], shipped)
+        files.add(shipped)
+    for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
+        if old not in files:
+            old.unlink()
+    return envs
 
 
 def main():
-    envs = {}
-    for name in CARS:
-        t0 = time.time()
-        envs[name] = references.envelope(name)
-        print(f"{name}: envelope in {time.time() - t0:.0f} s")
-        # Ship the table with the package, so that a fresh clone need not trim it.
-        key = references.params_key(
-            name, speeds=references.speed_grid(name), n_lateral=references.N_LATERAL
-        )
-        shipped = references.SHIPPED_DIR / references.envelope_file(name, key)
-        for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
-            if old != shipped:
-                old.unlink()
-        references.save_envelope(envs[name], shipped)
+    envs = {name: ship(name)[0.0] for name in CARS}
     fig, axes = plt.subplots(1, len(SHOW), figsize=(4 * len(SHOW), 4.4), sharey=True)
     for ax, v in zip(axes, SHOW, strict=True):
         for name, colour in CARS.items():

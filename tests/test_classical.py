@@ -242,13 +242,38 @@ def _lap_id(path) -> str:
     return str(path.relative_to(_RESULTS).parent)
 
 
+def _skid_factor(path) -> float:
+    """The tyre skid factor a committed lap was driven at: its run's ``config.json``
+    (the nearest one above the lap within the results), else 0 (the controller's
+    laps, SPEC §3's default)."""
+    for folder in pathlib.Path(path).parents:
+        if folder == _RESULTS.parent:
+            break
+        if (folder / "config.json").exists():
+            config = json.loads((folder / "config.json").read_text())
+            return float(config.get("skid_factor", 0.0))
+    return 0.0
+
+
 @pytest.mark.parametrize("path", _committed_laps(), ids=_lap_id)
 def test_committed_laps_lie_inside_their_cars_envelopes(path):
-    """The envelope's second validation on every lap in the repository."""
+    """The envelope's second validation on every lap in the repository, against the
+    envelope of the car it was driven with (its skid factor included: at 0.3 the
+    tyres grip more, ``(1 + k_skid s)``, so the default car's table does not hold)."""
     from a4wd_jax import analysis
 
     tel, car = analysis.load_telemetry(path)
-    check = references.lap_outside_envelope(references.envelope(car), tel)
+    skid = _skid_factor(path)
+    if skid == 0.0:
+        env = references.envelope(car)
+    else:
+        env = references.shipped_envelope(car, cars.make(car, skid_factor=skid))
+        if env is None:
+            pytest.skip(
+                f"no shipped envelope of the {car} car at skid factor {skid} "
+                "(python experiments/envelope_figure.py ships it)"
+            )
+    check = references.lap_outside_envelope(env, tel)
     # Not vacuous: at least 25 quasi-steady samples (1.25 s). The agents' laps are
     # jerky: the active seed-2 lap keeps 41 of its 1,800 samples.
     assert check["checked"] >= 25

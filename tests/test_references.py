@@ -203,3 +203,22 @@ def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
     env = references.envelope("active", speeds=(20, 30.0), n_lateral=3)
     assert trimmed == [] and not list(cache.glob(".*"))
     np.testing.assert_array_equal(env.a_x_min, full.a_x_min)
+
+
+def test_shipped_envelope_is_the_default_table_or_none(monkeypatch):
+    """The shipped table of the default car is what `envelope` reads; a car that no
+    table was shipped for gives None, not a trim (which would take minutes)."""
+    monkeypatch.setattr(references, "_MEMORY", {})
+    shipped = references.shipped_envelope("active")
+    assert shipped is not None
+    for a, b in zip(
+        shipped.arrays(), references.envelope("active").arrays(), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.setattr(
+        references,
+        "compute_envelope",
+        lambda *a, **k: pytest.fail("shipped_envelope trimmed"),
+    )
+    odd = cars.make("active", skid_factor=0.7)
+    assert references.shipped_envelope("active", odd) is None
