@@ -85,18 +85,20 @@ class Source:
 def _latest_lap(run_dir: Path) -> Path:
     """The lap a run directory stands for.
 
-    ``evaluation/lap_0.npz`` (written by ``a4wd_jax.evaluate``) if present; else the
-    fastest finished deterministic evaluation lap of training (``evals/summary.jsonl``);
-    else the latest evaluation lap.
+    ``evaluation/lap_0.npz`` (written by ``a4wd_jax.evaluate``) if present; else
+    ``evaluation/best/lap_0.npz`` (the best policy's lap that ``experiments/study.py
+    summarize`` commits with each campaign run); else the fastest finished
+    deterministic evaluation lap of training (``evals/summary.jsonl``); else the
+    latest evaluation lap.
     """
-    own = run_dir / "evaluation" / "lap_0.npz"
-    if own.exists():
-        return own
+    for own in (run_dir / "evaluation", run_dir / "evaluation" / "best"):
+        if (own / "lap_0.npz").exists():
+            return own / "lap_0.npz"
     laps = sorted((run_dir / "evals").glob("step_*.npz"))
     if not laps:
         raise FileNotFoundError(
-            f"{run_dir}: no evaluation/lap_0.npz and no evals/step_*.npz; run "
-            f"python -m a4wd_jax.evaluate {run_dir} first"
+            f"{run_dir}: no evaluation/lap_0.npz, evaluation/best/lap_0.npz or "
+            f"evals/step_*.npz; run python -m a4wd_jax.evaluate {run_dir} first"
         )
     summary = run_dir / "evals" / "summary.jsonl"
     if summary.exists():

@@ -146,3 +146,22 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
         img = mpimg.imread(p)
         assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 300, p
         assert img.std() > 0.01, p  # not a blank canvas
+
+
+def test_a_run_stands_for_its_own_lap_then_the_committed_best_lap(tmp_path):
+    """`analyze` and the notebook take a campaign run directory as committed: its
+    `evaluation/best/lap_0.npz`; a user's own `evaluate` lap comes first."""
+    import shutil
+
+    run = tmp_path / "run"
+    with pytest.raises(FileNotFoundError, match="evaluation/best/lap_0.npz"):
+        analyze._latest_lap(run)
+    lap = (
+        Path(__file__).resolve().parents[1]
+        / "experiments/results/campaign/passive_clipped_gaussian_s2/evaluation/best"
+    )
+    (run / "evaluation" / "best").mkdir(parents=True)
+    shutil.copy(lap / "lap_0.npz", run / "evaluation" / "best" / "lap_0.npz")
+    assert analyze._latest_lap(run) == run / "evaluation" / "best" / "lap_0.npz"
+    shutil.copy(lap / "lap_0.npz", run / "evaluation" / "lap_0.npz")
+    assert analyze._latest_lap(run) == run / "evaluation" / "lap_0.npz"
