@@ -815,13 +815,19 @@ def _load_envelope(name: str, path) -> Envelope:
         return Envelope(car=name, **{k: d[k] for k in d.files})
 
 
-def shipped_envelope(name: str, params=None) -> Envelope | None:
-    """The package's shipped table (:data:`SHIPPED_DIR`) of car ``name`` with
-    ``params`` on the default grid, or ``None`` where none is shipped; never trims
-    (``experiments/envelope_figure.py`` ships the tables)."""
+def shipped_path(name: str, params=None) -> pathlib.Path:
+    """Where the package ships car ``name``'s table with ``params`` on the default
+    grid (:data:`SHIPPED_DIR`; the file need not exist)."""
     speeds = tuple(float(v) for v in speed_grid(name, params))
     key = params_key(name, params, speeds=speeds, n_lateral=N_LATERAL)
-    path = SHIPPED_DIR / envelope_file(name, key)
+    return SHIPPED_DIR / envelope_file(name, key)
+
+
+def shipped_envelope(name: str, params=None) -> Envelope | None:
+    """The package's shipped table of car ``name`` with ``params`` on the default
+    grid (:func:`shipped_path`), or ``None`` where none is shipped; never trims
+    (``experiments/envelope_figure.py`` ships the tables)."""
+    path = shipped_path(name, params)
     return _load_envelope(name, path) if path.exists() else None
 
 

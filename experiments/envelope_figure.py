@@ -38,11 +38,7 @@ def ship(name: str, skid_factors=SKID_FACTORS) -> dict:
         t0 = time.time()
         envs[skid] = references.envelope(name, params=params)
         print(f"{name} (skid factor {skid}): envelope in {time.time() - t0:.0f} s")
-        speeds = tuple(float(v) for v in references.speed_grid(name, params))
-        key = references.params_key(
-            name, params, speeds=speeds, n_lateral=references.N_LATERAL
-        )
-        shipped = references.SHIPPED_DIR / references.envelope_file(name, key)
+        shipped = references.shipped_path(name, params)
         references.save_envelope(envs[skid], shipped)
         files.add(shipped)
     for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
