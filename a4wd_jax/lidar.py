@@ -42,20 +42,21 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
    chunk lies beyond where the ray entered that chunk's box, so the answer is exact
    whenever the nearest exact crossing comes before the next box entry;
    `scan_checked` reports that condition per ray.
-4. `scan`, under `jax.vmap` (`scan_batch`), first runs a cheaper pass: only the
-   ``near`` chunks to either side of the car's (2: the 160 m of each edge from 64 to
-   95 m behind the car to 64 to 95 m ahead, against the window's 897 m), and only
-   the one box each ray enters first is tested exactly. Its answer is certified when
-   the crossing comes no later than the ray's next box entry among those chunks and
-   no farther than the car's distance to the boxes of the rest of the window (a
-   crossing there is at least that far). On brondehach's random starts 94 % of the
-   rays are certified so; the others are gathered into a static batch
-   (``jnp.nonzero(size=...)``) and redone by the box method of 3., and the rare ray
-   that is still uncertified there by a brute force over every segment of the
-   window (a while loop takes more batches when there are more rays than a batch
-   holds). So every ray reads the first crossing with the segments within
-   ``window``, whichever pass answers it, at about a third of the box method's cost
-   for a batch.
+4. `scan`, under `jax.vmap` (`scan_batch`), first runs a cheaper pass: only the ``near``
+   chunks to either side of the car's (2: the 160 m of each edge from 64 to 95 m behind
+   the car to 64 to 95 m ahead, against the window's 897 m), and only the one box each
+   ray enters first is tested exactly. Its answer is certified when the crossing comes
+   no later than the ray's next box entry among those chunks and no farther than a lower
+   bound on the car's distance to the boxes of the rest of the window (a crossing there
+   is at least that far): a per-track table holds, for every 8 samples, a reference
+   point's distance to those boxes, and the car's distance from the reference point is
+   subtracted (`_far_bound`). On brondehach's random starts 94 % of the rays are
+   certified so; the others are gathered into a static batch (``jnp.nonzero(size=...)``)
+   and redone by the box method of 3., and the rare ray that is still uncertified there
+   by a brute force over every segment of the window (a while loop takes more batches
+   when there are more rays than a batch holds). So every ray reads the first crossing
+   with the segments within ``window``, whichever pass answers it, at about a third of
+   the box method's cost for a batch.
 """
 
 from __future__ import annotations
@@ -123,6 +124,22 @@ def _edge_chunks(track: Track, chunk: int):
         axis=-1,
     )
     return vx, vy, box
+
+
+def _directions(yaw, angles):
+    """Unit directions (x, y) of rays at ``angles`` [17] from headings ``yaw`` [...],
+    as [..., 17] each: the rays' fixed directions rotated by the yaw.
+
+    Two sines and cosines per car, not per ray: XLA computes cos and sin with scalar
+    calls and counts them as cheap, so it recomputes them in every consumer (each box
+    and each segment a ray is tested against) unless a division (which it keeps as
+    one array) follows them; here the division is by their norm (1 within an ulp).
+    """
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    norm = jnp.sqrt(cy * cy + sy * sy)
+    cy, sy = (cy / norm)[..., None], (sy / norm)[..., None]
+    ca, sa = jnp.cos(angles), jnp.sin(angles)
+    return cy * ca - sy * sa, sy * ca + cy * sa
 
 
 def _ray_segments(px, py, rx, ry, ax, ay, bx, by):
@@ -243,6 +260,31 @@ def _tag(key):
     return jax.lax.bitcast_convert_type(((bits & ~127) - 128) | lane, jnp.float32)
 
 
+def _two_nearest_entries(box, x, y, rx, ry):
+    """Tagged keys (`_tag`) of the nearest and the second nearest box entry of each
+    ray [R, 1] among the boxes [B, 8], as [R] each.
+
+    A loop over the boxes, so that XLA materialises the two keys once: written as
+    one expression, XLA fuses the slab tests into each of the keys' consumers and
+    computes them three times.
+    """
+    n_box = box.shape[0]
+    if n_box > 128:
+        raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
+
+    def body(b, carry):
+        first, second = carry
+        one = jax.lax.dynamic_slice_in_dim(box, b, 1)
+        key = _box_entries(one, x, y, rx, ry)[:, 0]
+        bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
+        key = jax.lax.bitcast_convert_type(((bits & ~127) - 128) | b, jnp.float32)
+        first, key = jnp.minimum(first, key), jnp.maximum(first, key)
+        return first, jnp.minimum(second, key)
+
+    far = jnp.full(rx.shape[:1], _FAR, jnp.float32)
+    return jax.lax.fori_loop(0, n_box, body, (far, far))
+
+
 def _untag(tagged):
     """(box index, key - 1 rounded down) of tagged keys (see `_tag`)."""
     return jax.lax.bitcast_convert_type(tagged, jnp.int32) & 127, tagged - 1.0
@@ -270,15 +312,15 @@ def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk):
     return t.min(axis=(1, 2))
 
 
-def _box_rays(track, x, y, ang, s_hint, window, chunk, candidates):
-    """The box method (module doc, 3.) for rays [R] at angles ``ang`` from one point:
+def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
+    """The box method (module doc, 3.) for rays [R] of directions (c, s) from a point:
     (distance capped at 300, whether certified exact), each [R]."""
     vx, vy, box = _edge_chunks(track, chunk)
     i0 = _sample_index(track, s_hint)
     ids = _window_chunks(i0, window, chunk, track.n)
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
-    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
+    rx, ry = c[:, None], s[:, None]  # [R, 1]
     rest = _tag(_box_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry))  # [R, 2W]
     # The candidates with the nearest box entries, by repeated minimum.
     picks = []
@@ -295,23 +337,17 @@ def _box_rays(track, x, y, ang, s_hint, window, chunk, candidates):
     return dist, (dist <= next_entry) | (next_entry >= MAX_RANGE)
 
 
-def _fast_rays(track, x, y, ang, s_hint, window, chunk, near):
-    """The fast pass (module doc, 4.) for rays [R] from one point: (distance capped
+def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
+    """The fast pass (module doc, 4.) for rays [R] of directions (c, s) [R] from one
+    point (`_directions`): (distance capped
     at 300, whether certified equal to the box method's window answer), each [R]."""
     vx, vy, box = _edge_chunks(track, chunk)
     i0 = _sample_index(track, s_hint)
     ids, far = _split_window(i0, window, chunk, near, track.n)
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
-    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]  # [R, 1]
-    tagged = _tag(_box_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry))  # [R, 2Wn]
-    # The nearest entry and the second nearest, in one pass over the boxes.
-    first = tagged[:, 0]
-    second = jnp.full(first.shape, _FAR, jnp.float32)
-    for b in range(1, tagged.shape[1]):
-        key = tagged[:, b]
-        first, key = jnp.minimum(first, key), jnp.maximum(first, key)
-        second = jnp.minimum(second, key)
+    rx, ry = c[:, None], s[:, None]  # [R, 1]
+    first, second = _two_nearest_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry)
     best = _untag(first)[0][:, None]  # [R, 1]
     w = ids.shape[0]
     edge, cid = best // w, ids[best % w]
@@ -319,11 +355,43 @@ def _fast_rays(track, x, y, ang, s_hint, window, chunk, near):
     dist = jnp.minimum(t, MAX_RANGE)
     bound = _untag(second)[1]
     if far is not None:  # nothing in the rest of the window is nearer than its boxes
-        bound = jnp.minimum(bound, _box_distance(box[:, far].reshape(-1, 8), x, y))
+        bound = jnp.minimum(
+            bound, _far_bound(track, box, x, y, i0, window, chunk, near)
+        )
     return dist, (dist <= bound) | (bound >= MAX_RANGE)
 
 
-def _brute_rays(track, x, y, ang, s_hint, window):
+def _far_bound(track, box, x, y, i0, window, chunk, near, group: int = 8):
+    """A lower bound on the distance from the point to the boxes of the window's
+    chunks beyond the ``near`` ones: the table of `_far_table` at the car's group of
+    ``group`` samples, less the car's distance from that group's reference point
+    (the triangle inequality, so it holds wherever the car is)."""
+    rx, ry, dist = _far_table(track, box, window, chunk, near, group)
+    g = i0 // group
+    return dist[g] - jnp.sqrt((x - rx[g]) ** 2 + (y - ry[g]) ** 2)
+
+
+def _far_table(track, box, window, chunk, near, group):
+    """Per group of ``group`` samples (all in one chunk, so with the same far
+    chunks): the reference point (its middle sample's centre-line point) and its
+    distance to the nearest far box. Depends on the track only (computed once per
+    call under `jax.vmap`)."""
+    if chunk % group:
+        raise ValueError(f"chunk {chunk} is not a multiple of group {group}")
+    n = track.n
+    n_groups = -(-n // group)
+    start = jax.lax.iota(jnp.int32, n_groups) * group
+    ref = jnp.minimum(start + group // 2, n - 1)
+    rx, ry = track.x[ref], track.y[ref]
+
+    def one(i, px, py):
+        far = _split_window(i, window, chunk, near, n)[1]
+        return _box_distance(box[:, far].reshape(-1, 8), px, py)
+
+    return rx, ry, jax.vmap(one)(start, rx, ry)
+
+
+def _brute_rays(track, x, y, c, s, s_hint, window):
     """Nearest crossing with every edge segment within ``window`` of the car's sample
     (the scan's definition, no shortcut), capped at 300: [R]."""
     n = track.n
@@ -335,7 +403,7 @@ def _brute_rays(track, x, y, ang, s_hint, window):
     k = (j + 1) % n
     ax, ay = jnp.concatenate([xl[j], xr[j]]), jnp.concatenate([yl[j], yr[j]])
     bx, by = jnp.concatenate([xl[k], xr[k]]), jnp.concatenate([yl[k], yr[k]])
-    rx, ry = jnp.cos(ang)[:, None], jnp.sin(ang)[:, None]
+    rx, ry = c[:, None], s[:, None]
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     t = _ray_segments(x, y, rx, ry, ax, ay, bx, by)
@@ -368,8 +436,8 @@ def scan_checked(
     Returns:
         (dist, exact): [17] float32 distances [m], capped at 300, and [17] bools.
     """
-    ang = yaw + jnp.asarray(RAY_ANGLES, jnp.float32)
-    return _box_rays(track, x, y, ang, s_hint, window, chunk, candidates)
+    c, s = _directions(yaw, jnp.asarray(RAY_ANGLES, jnp.float32))
+    return _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates)
 
 
 def _patch(values, todo, fn, inputs, capacity: int):
@@ -432,20 +500,23 @@ def scan_batch(
     cap_box, cap_brute = (min(max(int(c), 1), r) for c in capacity)
     if angles is None:
         angles = jnp.asarray(RAY_ANGLES, jnp.float32)
-    ang = yaw[:, None] + angles  # [N, 17]
-    dist, ok = jax.vmap(_fast_rays, in_axes=(None, 0, 0, 0, 0, None, None, None))(
-        track, x, y, ang, s_hint, window, chunk, near
+    c, s = _directions(yaw, angles)  # [N, 17] each
+    dist, ok = jax.vmap(_fast_rays, in_axes=(None, 0, 0, 0, 0, 0, None, None, None))(
+        track, x, y, c, s, s_hint, window, chunk, near
     )
     # Per ray, for the passes that redo rays.
-    per_ray = [jnp.repeat(a, N_RAYS) for a in (x, y, s_hint)]
-    per_ray.insert(2, ang.reshape(-1))
+    per_ray = [jnp.repeat(a, N_RAYS) for a in (x, y)]
+    per_ray += [c.reshape(-1), s.reshape(-1), jnp.repeat(s_hint, N_RAYS)]
 
-    def box_fn(px, py, a, s):
-        d, k = _box_rays(track, px, py, a[None], s, window, chunk, candidates)
+    def box_fn(px, py, pc, ps, sh):
+        d, k = _box_rays(
+            track, px, py, pc[None], ps[None], sh, window, chunk, candidates
+        )
         return d[0], k[0]
 
-    def brute_fn(px, py, a, s):
-        return _brute_rays(track, px, py, a[None], s, window)[0], jnp.bool_(True)
+    def brute_fn(px, py, pc, ps, sh):
+        d = _brute_rays(track, px, py, pc[None], ps[None], sh, window)
+        return d[0], jnp.bool_(True)
 
     flat = dist.reshape(-1)
     flat, unsure = _patch(flat, ~ok.reshape(-1), box_fn, per_ray, cap_box)
@@ -494,7 +565,7 @@ def _scan_op(window: int, chunk: int, near: int):
     @op.defjvp
     def op_jvp(primals, tangents):
         def brute(track, x, y, yaw, s_hint, angles):
-            return _brute_rays(track, x, y, yaw + angles, s_hint, window)
+            return _brute_rays(track, x, y, *_directions(yaw, angles), s_hint, window)
 
         return op(*primals), jax.jvp(brute, primals, tangents)[1]
 
