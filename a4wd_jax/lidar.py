@@ -207,8 +207,12 @@ def _sample_index(track: Track, s_hint):
 
 
 def _in_window(j, i0, n: int, window: int):
-    """Whether edge segment ``j`` is within ``window`` samples of ``i0`` (periodic)."""
-    lag = (j - i0) % n
+    """Whether edge segment ``j`` is within ``window`` samples of ``i0`` (periodic),
+    for ``0 <= i0 < n`` and ``0 <= j < 2 n`` (chunk positions; the last chunk is
+    padded). The lag is wrapped by selects: an integer remainder does not vectorise."""
+    lag = j - i0
+    lag = jnp.where(lag < 0, lag + n, lag)
+    lag = jnp.where(lag >= n, lag - n, lag)
     return (lag <= window) | (lag >= n - window)
 
 
@@ -290,10 +294,12 @@ def _untag(tagged):
     return jax.lax.bitcast_convert_type(tagged, jnp.int32) & 127, tagged - 1.0
 
 
-def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk):
+def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk, mask=True):
     """Nearest crossing of each ray with the segments of its chunks (inf: none).
 
     rx, ry: [R, 1]; edge, cid: [R, K] the (edge, chunk) pairs to test per ray.
+    mask: drop the segments beyond ``window`` (False where every chunk tested lies
+    within it).
     """
     sx, sy = vx[edge, cid], vy[edge, cid]  # [R, K, chunk + 1]
     t = _ray_segments(
@@ -308,7 +314,8 @@ def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk):
     )
     # Only the segments within the window (the chunks at its ends hold some beyond).
     j = cid[..., None] * chunk + jnp.arange(chunk, dtype=jnp.int32)  # [R, K, chunk]
-    t = jnp.where(_in_window(j, i0, track.n, window), t, jnp.inf)
+    if mask:
+        t = jnp.where(_in_window(j, i0, track.n, window), t, jnp.inf)
     return t.min(axis=(1, 2))
 
 
@@ -351,7 +358,12 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     best = _untag(first)[0][:, None]  # [R, 1]
     w = ids.shape[0]
     edge, cid = best // w, ids[best % w]
-    t = _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk)
+    # The near chunks lie within the window (their farthest segment is (near + 1)
+    # chunk - 1 samples from the car's) unless they are the whole window.
+    inside = far is not None and (near + 1) * chunk - 1 <= window
+    t = _chunk_hits(
+        track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk, not inside
+    )
     dist = jnp.minimum(t, MAX_RANGE)
     bound = _untag(second)[1]
     if far is not None:  # nothing in the rest of the window is nearer than its boxes
