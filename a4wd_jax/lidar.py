@@ -51,7 +51,7 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
    is at least that far): a per-track table holds, for every 8 samples, a reference
    point's distance to those boxes, and the car's distance from the reference point is
    subtracted (`_far_bound`). On brondehach's random starts 94 % of the rays are
-   certified so; the others are gathered into a static batch (``jnp.nonzero(size=...)``)
+   certified so; the others are gathered into a static batch (`_first_true`)
    and redone by the box method of 3., and the rare ray that is still uncertified there
    by a brute force over every segment of the window (a while loop takes more batches
    when there are more rays than a batch holds). So every ray reads the first crossing
@@ -179,24 +179,39 @@ def _window_chunks(i0, window: int, chunk: int, n: int):
     return (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks
 
 
-def _split_window(i0, window: int, chunk: int, near: int, n: int):
-    """The fast pass's chunks: the ``near`` ones to either side of the car's, and the
-    rest of the window's (``far``, possibly empty), as ids [Wn] and [Wf]."""
+def _near_sides(near) -> tuple[int, int]:
+    """(behind, ahead): ``near`` as a pair of chunk counts (an int is both)."""
+    if isinstance(near, (tuple, list)):
+        back, ahead = (int(v) for v in near)
+    else:
+        back = ahead = int(near)
+    if back < 0 or ahead < 0:
+        raise ValueError(f"near chunks must be >= 0, got {near}")
+    return back, ahead
+
+
+def _split_window(i0, window: int, chunk: int, near, n: int):
+    """The fast pass's chunks: ``near`` = (behind, ahead) of the car's (an int is
+    both), and the rest of the window's (``far``, None where empty), as ids [Wn]
+    and [Wf]."""
     n_chunks = -(-n // chunk)
     half = _half_window(window, chunk, n)
+    back, ahead = (min(v, half) for v in _near_sides(near))
     c0 = i0 // chunk
-    if 2 * near + 1 >= n_chunks or near >= half:
-        return _window_chunks(i0, window, chunk, n), None
-    near_off = jnp.arange(-near, near + 1, dtype=jnp.int32)
-    if 2 * half + 1 >= n_chunks:
-        far_off = jnp.arange(near + 1, n_chunks - near, dtype=jnp.int32)
+    if 2 * half + 1 >= n_chunks:  # the window is the whole track
+        if back + ahead + 1 >= n_chunks:
+            return _window_chunks(i0, window, chunk, n), None
+        far_off = jnp.arange(ahead + 1, n_chunks - back, dtype=jnp.int32)
     else:
+        if back == half and ahead == half:
+            return _window_chunks(i0, window, chunk, n), None
         far_off = jnp.concatenate(
             [
-                jnp.arange(-half, -near, dtype=jnp.int32),
-                jnp.arange(near + 1, half + 1, dtype=jnp.int32),
+                jnp.arange(-half, -back, dtype=jnp.int32),
+                jnp.arange(ahead + 1, half + 1, dtype=jnp.int32),
             ]
         )
+    near_off = jnp.arange(-back, ahead + 1, dtype=jnp.int32)
     return (c0 + near_off) % n_chunks, (c0 + far_off) % n_chunks
 
 
@@ -360,7 +375,7 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     edge, cid = best // w, ids[best % w]
     # The near chunks lie within the window (their farthest segment is (near + 1)
     # chunk - 1 samples from the car's) unless they are the whole window.
-    inside = far is not None and (near + 1) * chunk - 1 <= window
+    inside = far is not None and (max(_near_sides(near)) + 1) * chunk - 1 <= window
     t = _chunk_hits(
         track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk, not inside
     )
@@ -452,10 +467,37 @@ def scan_checked(
     return _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates)
 
 
+def _prefix_count(v, block: int = 32):
+    """Inclusive prefix sums of ``v`` [n] (small non-negative integers as float32,
+    exact below 2**24) by matrix products with a triangular matrix of ones, block by
+    block and then over the blocks' totals (XLA's CPU cumsum is several times
+    slower)."""
+    n = v.shape[0]
+    x = jnp.pad(v, (0, -n % block)).reshape(-1, block)
+    ones = jnp.triu(jnp.ones((block, block), jnp.float32))
+    within = jnp.dot(x, ones, precision=jax.lax.Precision.HIGHEST)
+    if x.shape[0] > 1:
+        total = within[:, -1]
+        within = within + (_prefix_count(total, block) - total)[:, None]
+    return within.reshape(-1)[:n]
+
+
+def _first_true(mask, size: int):
+    """Indices [size] of the first ``size`` True entries of ``mask`` [n], in order,
+    then n: ``jnp.nonzero(mask, size=size, fill_value=n)[0]``, at a quarter of its
+    cost on XLA's CPU backend (a prefix count and a binary search)."""
+    n = mask.shape[0]
+    if n >= 2**24:
+        raise ValueError(f"{n} entries: the float32 prefix count is exact below 2**24")
+    count = _prefix_count(mask.astype(jnp.float32))
+    rank = jnp.arange(1, size + 1, dtype=jnp.float32)
+    return jnp.searchsorted(count, rank, side="left", method="scan").astype(jnp.int32)
+
+
 def _patch(values, todo, fn, inputs, capacity: int):
     """Recompute ``values`` [R] where ``todo`` [R] with ``fn``, ``capacity`` at a time.
 
-    The rays to redo are gathered into a static batch (``jnp.nonzero(size=...)``), so
+    The rays to redo are gathered into a static batch (`_first_true`), so
     the cost follows how many there are, and a while loop takes further batches while
     any are left. ``fn`` maps per-ray inputs to (value, certified). Returns the new
     values and, per ray, whether ``fn`` left it uncertified (False where not redone).
@@ -464,7 +506,7 @@ def _patch(values, todo, fn, inputs, capacity: int):
 
     def body(carry):
         vals, unsure, left = carry
-        idx = jnp.nonzero(left, size=capacity, fill_value=r)[0]
+        idx = _first_true(left, capacity)
         v, ok = jax.vmap(fn)(*(a[jnp.minimum(idx, r - 1)] for a in inputs))
         vals = vals.at[idx].set(v, mode="drop")
         unsure = unsure.at[idx].set(~ok, mode="drop")
@@ -619,5 +661,5 @@ def scan(
         [17] float32 distances [m], capped at 300.
     """
     angles = jnp.asarray(RAY_ANGLES, jnp.float32)
-    op = _scan_op(int(window), int(chunk), int(near))
+    op = _scan_op(int(window), int(chunk), _near_sides(near))
     return op(track, x, y, yaw, s_hint, angles)

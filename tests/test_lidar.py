@@ -471,6 +471,21 @@ def test_patch_redoes_only_the_rays_asked_in_batches():
     np.testing.assert_array_equal(unsure, todo & (np.arange(10) >= 5))
 
 
+@pytest.mark.parametrize(
+    "n, size, share",
+    [(34816, 2176, 0.06), (1000, 64, 0.5), (70, 8, 0.0), (70, 100, 0.3), (33, 5, 1.0)],
+)
+def test_first_true_is_nonzero_with_a_size(n, size, share):
+    # The patches' gather of the rays to redo, against jnp.nonzero's own answer:
+    # fewer True entries than the size (the rest filled with n), more (the first
+    # ones in order), none and all.
+    mask = np.random.default_rng(n).random(n) < share
+    got = jax.jit(li._first_true, static_argnums=1)(jnp.asarray(mask), size)
+    want = np.flatnonzero(mask)[:size]
+    want = np.concatenate([want, np.full(size - len(want), n)])
+    np.testing.assert_array_equal(np.asarray(got), want)
+
+
 def test_scan_derivatives_match_the_straight_road():
     # On the stadium's straight (edges y = +-6, along +x) a left ray at angle a + yaw
     # from (x, y) reads (6 - y) / sin(a + yaw): d/dy = -1 / sin, d/dyaw = -(6 - y)
