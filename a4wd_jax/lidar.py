@@ -179,39 +179,24 @@ def _window_chunks(i0, window: int, chunk: int, n: int):
     return (c0 + jnp.arange(-half, half + 1, dtype=jnp.int32)) % n_chunks
 
 
-def _near_sides(near) -> tuple[int, int]:
-    """(behind, ahead): ``near`` as a pair of chunk counts (an int is both)."""
-    if isinstance(near, (tuple, list)):
-        back, ahead = (int(v) for v in near)
-    else:
-        back = ahead = int(near)
-    if back < 0 or ahead < 0:
-        raise ValueError(f"near chunks must be >= 0, got {near}")
-    return back, ahead
-
-
-def _split_window(i0, window: int, chunk: int, near, n: int):
-    """The fast pass's chunks: ``near`` = (behind, ahead) of the car's (an int is
-    both), and the rest of the window's (``far``, None where empty), as ids [Wn]
-    and [Wf]."""
+def _split_window(i0, window: int, chunk: int, near: int, n: int):
+    """The fast pass's chunks: the ``near`` ones to either side of the car's, and the
+    rest of the window's (``far``, possibly empty), as ids [Wn] and [Wf]."""
     n_chunks = -(-n // chunk)
     half = _half_window(window, chunk, n)
-    back, ahead = (min(v, half) for v in _near_sides(near))
     c0 = i0 // chunk
-    if 2 * half + 1 >= n_chunks:  # the window is the whole track
-        if back + ahead + 1 >= n_chunks:
-            return _window_chunks(i0, window, chunk, n), None
-        far_off = jnp.arange(ahead + 1, n_chunks - back, dtype=jnp.int32)
+    if 2 * near + 1 >= n_chunks or near >= half:
+        return _window_chunks(i0, window, chunk, n), None
+    near_off = jnp.arange(-near, near + 1, dtype=jnp.int32)
+    if 2 * half + 1 >= n_chunks:
+        far_off = jnp.arange(near + 1, n_chunks - near, dtype=jnp.int32)
     else:
-        if back == half and ahead == half:
-            return _window_chunks(i0, window, chunk, n), None
         far_off = jnp.concatenate(
             [
-                jnp.arange(-half, -back, dtype=jnp.int32),
-                jnp.arange(ahead + 1, half + 1, dtype=jnp.int32),
+                jnp.arange(-half, -near, dtype=jnp.int32),
+                jnp.arange(near + 1, half + 1, dtype=jnp.int32),
             ]
         )
-    near_off = jnp.arange(-back, ahead + 1, dtype=jnp.int32)
     return (c0 + near_off) % n_chunks, (c0 + far_off) % n_chunks
 
 
@@ -375,7 +360,7 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     edge, cid = best // w, ids[best % w]
     # The near chunks lie within the window (their farthest segment is (near + 1)
     # chunk - 1 samples from the car's) unless they are the whole window.
-    inside = far is not None and (max(_near_sides(near)) + 1) * chunk - 1 <= window
+    inside = far is not None and (near + 1) * chunk - 1 <= window
     t = _chunk_hits(
         track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk, not inside
     )
@@ -661,5 +646,5 @@ def scan(
         [17] float32 distances [m], capped at 300.
     """
     angles = jnp.asarray(RAY_ANGLES, jnp.float32)
-    op = _scan_op(int(window), int(chunk), _near_sides(near))
+    op = _scan_op(int(window), int(chunk), int(near))
     return op(track, x, y, yaw, s_hint, angles)
