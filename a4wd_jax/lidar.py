@@ -268,25 +268,28 @@ def _two_nearest_entries(box, x, y, rx, ry):
     """Tagged keys (`_tag`) of the nearest and the second nearest box entry of each
     ray [R, 1] among the boxes [B, 8], as [R] each.
 
-    A loop over the boxes, so that XLA materialises the two keys once: written as
-    one expression, XLA fuses the slab tests into each of the keys' consumers and
-    computes them three times.
+    A loop over the boxes whose carry is the pair as one complex64 array: XLA fuses
+    cheap producers into each consumer and computes a fusion's inputs per output
+    element, so written as one expression (or with two carries) it computed the slab
+    tests once for each consumer of the two keys (three times, then twice); packed
+    into one array they are computed once per box and ray.
     """
     n_box = box.shape[0]
     if n_box > 128:
         raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
 
-    def body(b, carry):
-        first, second = carry
+    def body(b, pair):
+        first, second = jnp.real(pair), jnp.imag(pair)
         one = jax.lax.dynamic_slice_in_dim(box, b, 1)
         key = _box_entries(one, x, y, rx, ry)[:, 0]
         bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
         key = jax.lax.bitcast_convert_type(((bits & ~127) - 128) | b, jnp.float32)
         first, key = jnp.minimum(first, key), jnp.maximum(first, key)
-        return first, jnp.minimum(second, key)
+        return jax.lax.complex(first, jnp.minimum(second, key))
 
     far = jnp.full(rx.shape[:1], _FAR, jnp.float32)
-    return jax.lax.fori_loop(0, n_box, body, (far, far))
+    pair = jax.lax.fori_loop(0, n_box, body, jax.lax.complex(far, far))
+    return jnp.real(pair), jnp.imag(pair)
 
 
 def _untag(tagged):
