@@ -331,7 +331,8 @@ def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = c[:, None], s[:, None]  # [R, 1]
-    rest = _tag(_box_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry))  # [R, 2W]
+    # Boxes in (chunk, edge) order: one gathered row of both edges per chunk.
+    rest = _tag(_box_entries(box.transpose(1, 0, 2)[ids].reshape(-1, 8), x, y, rx, ry))
     # The candidates with the nearest box entries, by repeated minimum.
     picks = []
     for _ in range(min(candidates, rest.shape[1])):
@@ -340,8 +341,7 @@ def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
         rest = jnp.where(rest == low, _FAR, rest)
     best = jnp.stack(picks, axis=1)  # [R, K]
     next_entry = _untag(rest.min(axis=1))[1]
-    w = ids.shape[0]
-    edge, cid = best // w, ids[best % w]
+    edge, cid = best % 2, ids[best // 2]
     t = _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk)
     dist = jnp.minimum(t, MAX_RANGE)
     return dist, (dist <= next_entry) | (next_entry >= MAX_RANGE)
@@ -357,10 +357,10 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = c[:, None], s[:, None]  # [R, 1]
-    first, second = _two_nearest_entries(box[:, ids].reshape(-1, 8), x, y, rx, ry)
+    rows = box.transpose(1, 0, 2)[ids].reshape(-1, 8)  # (chunk, edge) order
+    first, second = _two_nearest_entries(rows, x, y, rx, ry)
     best = _untag(first)[0][:, None]  # [R, 1]
-    w = ids.shape[0]
-    edge, cid = best // w, ids[best % w]
+    edge, cid = best % 2, ids[best // 2]
     # The near chunks lie within the window (their farthest segment is (near + 1)
     # chunk - 1 samples from the car's) unless they are the whole window.
     inside = far is not None and (near + 1) * chunk - 1 <= window
