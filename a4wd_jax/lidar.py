@@ -398,12 +398,24 @@ def _far_table(track, box, window, chunk, near, group):
     start = jax.lax.iota(jnp.int32, n_groups) * group
     ref = jnp.minimum(start + group // 2, n - 1)
     rx, ry = track.x[ref], track.y[ref]
-
-    def one(i, px, py):
-        far = _split_window(i, window, chunk, near, n)[1]
-        return _box_distance(box[:, far].reshape(-1, 8), px, py)
-
-    return rx, ry, jax.vmap(one)(start, rx, ry)
+    # Every box's distance from every reference point, [groups, 2, chunks] (no
+    # gather of each group's far boxes: XLA's gathers cost more than the products),
+    # then the minimum over the group's far chunks (`_split_window`'s, by lag).
+    n_chunks = box.shape[1]
+    half = _half_window(window, chunk, n)
+    qx = rx[:, None, None] - box[..., 0]
+    qy = ry[:, None, None] - box[..., 1]
+    pu = qx * box[..., 2] + qy * box[..., 3]
+    pv = qy * box[..., 2] - qx * box[..., 3]
+    du = jnp.maximum(jnp.maximum(box[..., 4] - pu, pu - box[..., 5]), 0.0)
+    dv = jnp.maximum(jnp.maximum(box[..., 6] - pv, pv - box[..., 7]), 0.0)
+    lag = jax.lax.iota(jnp.int32, n_chunks)[None, :] - (start // chunk)[:, None]
+    lag = jnp.where(lag < 0, lag + n_chunks, lag)  # [groups, chunks] in [0, n_chunks)
+    far = (lag > near) & (lag < n_chunks - near)
+    if 2 * half + 1 < n_chunks:  # the window is not the whole track
+        far = far & ((lag <= half) | (lag >= n_chunks - half))
+    d2 = jnp.where(far[:, None, :], du * du + dv * dv, jnp.inf)
+    return rx, ry, jnp.sqrt(d2.min(axis=(1, 2)))
 
 
 def _brute_rays(track, x, y, c, s, s_hint, window):
