@@ -238,14 +238,15 @@ def _box_entries(box, x, y, rx, ry):
     return jnp.where(t_in <= t_out, t_in, jnp.inf)
 
 
-def _box_distance(box, x, y):
-    """Euclidean distance from the point to the nearest of the boxes [B, 8] [m]."""
-    qx, qy = x - box[:, 0], y - box[:, 1]
-    pu = qx * box[:, 2] + qy * box[:, 3]
-    pv = qy * box[:, 2] - qx * box[:, 3]
-    du = jnp.maximum(jnp.maximum(box[:, 4] - pu, pu - box[:, 5]), 0.0)
-    dv = jnp.maximum(jnp.maximum(box[:, 6] - pv, pv - box[:, 7]), 0.0)
-    return jnp.sqrt((du * du + dv * dv).min())
+def _box_distance_sq(box, x, y):
+    """Squared Euclidean distance [m^2] from points (x, y) to boxes [..., 8], each
+    broadcast against the boxes' leading axes."""
+    qx, qy = x - box[..., 0], y - box[..., 1]
+    pu = qx * box[..., 2] + qy * box[..., 3]
+    pv = qy * box[..., 2] - qx * box[..., 3]
+    du = jnp.maximum(jnp.maximum(box[..., 4] - pu, pu - box[..., 5]), 0.0)
+    dv = jnp.maximum(jnp.maximum(box[..., 6] - pv, pv - box[..., 7]), 0.0)
+    return du * du + dv * dv
 
 
 def _tag(key):
@@ -257,11 +258,31 @@ def _tag(key):
     which keeps the exactness checks conservative; +1 keeps the keys normal floats
     (the CPU flushes denormals to zero). Decode with `_untag`."""
     n_box = key.shape[-1]
+    _check_box_count(n_box)
+    return _tag_lane(key, jnp.arange(n_box, dtype=jnp.int32))
+
+
+def _check_box_count(n_box: int):
+    """The tags hold a box index in 7 bits."""
     if n_box > 128:
         raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
-    lane = jnp.arange(n_box, dtype=jnp.int32)
+
+
+def _tag_lane(key, lane):
+    """`_tag` with the box index ``lane`` given (broadcast against ``key``)."""
     bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
     return jax.lax.bitcast_convert_type(((bits & ~127) - 128) | lane, jnp.float32)
+
+
+def _window_boxes(box, ids):
+    """The boxes [2 W, 8] of chunk ids [W], in (chunk, edge) order: one gathered row
+    holds both edges of a chunk (XLA's gathers cost per row). `_box_owner` decodes."""
+    return box.transpose(1, 0, 2)[ids].reshape(-1, 8)
+
+
+def _box_owner(lane, ids):
+    """(edge, chunk id) of lanes of `_window_boxes`."""
+    return lane % 2, ids[lane // 2]
 
 
 def _two_nearest_entries(box, x, y, rx, ry):
@@ -275,15 +296,12 @@ def _two_nearest_entries(box, x, y, rx, ry):
     into one array they are computed once per box and ray.
     """
     n_box = box.shape[0]
-    if n_box > 128:
-        raise ValueError(f"{n_box} boxes in the window; raise chunk or lower window")
+    _check_box_count(n_box)
 
     def body(b, pair):
         first, second = jnp.real(pair), jnp.imag(pair)
         one = jax.lax.dynamic_slice_in_dim(box, b, 1)
-        key = _box_entries(one, x, y, rx, ry)[:, 0]
-        bits = jax.lax.bitcast_convert_type(jnp.minimum(key + 1.0, _FAR), jnp.int32)
-        key = jax.lax.bitcast_convert_type(((bits & ~127) - 128) | b, jnp.float32)
+        key = _tag_lane(_box_entries(one, x, y, rx, ry)[:, 0], b)
         first, key = jnp.minimum(first, key), jnp.maximum(first, key)
         return jax.lax.complex(first, jnp.minimum(second, key))
 
@@ -331,8 +349,7 @@ def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = c[:, None], s[:, None]  # [R, 1]
-    # Boxes in (chunk, edge) order: one gathered row of both edges per chunk.
-    rest = _tag(_box_entries(box.transpose(1, 0, 2)[ids].reshape(-1, 8), x, y, rx, ry))
+    rest = _tag(_box_entries(_window_boxes(box, ids), x, y, rx, ry))  # [R, 2W]
     # The candidates with the nearest box entries, by repeated minimum.
     picks = []
     for _ in range(min(candidates, rest.shape[1])):
@@ -341,7 +358,7 @@ def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
         rest = jnp.where(rest == low, _FAR, rest)
     best = jnp.stack(picks, axis=1)  # [R, K]
     next_entry = _untag(rest.min(axis=1))[1]
-    edge, cid = best % 2, ids[best // 2]
+    edge, cid = _box_owner(best, ids)
     t = _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk)
     dist = jnp.minimum(t, MAX_RANGE)
     return dist, (dist <= next_entry) | (next_entry >= MAX_RANGE)
@@ -357,10 +374,9 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
     rx, ry = c[:, None], s[:, None]  # [R, 1]
-    rows = box.transpose(1, 0, 2)[ids].reshape(-1, 8)  # (chunk, edge) order
-    first, second = _two_nearest_entries(rows, x, y, rx, ry)
+    first, second = _two_nearest_entries(_window_boxes(box, ids), x, y, rx, ry)
     best = _untag(first)[0][:, None]  # [R, 1]
-    edge, cid = best % 2, ids[best // 2]
+    edge, cid = _box_owner(best, ids)
     # The near chunks lie within the window (their farthest segment is (near + 1)
     # chunk - 1 samples from the car's) unless they are the whole window.
     inside = far is not None and (near + 1) * chunk - 1 <= window
@@ -403,18 +419,13 @@ def _far_table(track, box, window, chunk, near, group):
     # then the minimum over the group's far chunks (`_split_window`'s, by lag).
     n_chunks = box.shape[1]
     half = _half_window(window, chunk, n)
-    qx = rx[:, None, None] - box[..., 0]
-    qy = ry[:, None, None] - box[..., 1]
-    pu = qx * box[..., 2] + qy * box[..., 3]
-    pv = qy * box[..., 2] - qx * box[..., 3]
-    du = jnp.maximum(jnp.maximum(box[..., 4] - pu, pu - box[..., 5]), 0.0)
-    dv = jnp.maximum(jnp.maximum(box[..., 6] - pv, pv - box[..., 7]), 0.0)
+    d2 = _box_distance_sq(box, rx[:, None, None], ry[:, None, None])
     lag = jax.lax.iota(jnp.int32, n_chunks)[None, :] - (start // chunk)[:, None]
     lag = jnp.where(lag < 0, lag + n_chunks, lag)  # [groups, chunks] in [0, n_chunks)
     far = (lag > near) & (lag < n_chunks - near)
     if 2 * half + 1 < n_chunks:  # the window is not the whole track
         far = far & ((lag <= half) | (lag >= n_chunks - half))
-    d2 = jnp.where(far[:, None, :], du * du + dv * dv, jnp.inf)
+    d2 = jnp.where(far[:, None, :], d2, jnp.inf)
     return rx, ry, jnp.sqrt(d2.min(axis=(1, 2)))
 
 
