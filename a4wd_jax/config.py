@@ -11,9 +11,10 @@
   scaled by 0.1 for the learner: with the paper's returns in metres (V ~ 500) and SB3's
   value clipping, V moves at most 0.2 per rollout and the critic needs thousands of
   rollouts to reach the returns' scale (SPEC §1); unclipped, a critic on returns of
-  order 50 converges within tens of iterations. The entropy coefficient is scaled with
-  the rewards (0.01 x 0.1 = 0.001) so that the entropy bonus keeps the paper's weight
-  against the progress reward (at 0.01 the policy's spread kept growing). Logged
+  order 50 converges within tens of iterations. The entropy coefficient is 0.001, a
+  tenth of the paper's weight: advantages are normalised per minibatch (SB3), so the
+  reward scale does not reach the policy gradient and does not scale the entropy
+  bonus's balance either; at 0.01 the policy's spread kept growing. Logged
   rewards and returns stay in the env's units.
 * ``tiny``: a few envs and a small network, for tests.
 
@@ -34,7 +35,7 @@ import math
 from dataclasses import dataclass
 
 from a4wd_jax.cars import KINDS as CAR_KINDS
-from a4wd_jax.distributions import check_kind
+from a4wd_jax.distributions import GAUSSIAN, check_kind
 
 PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
 
@@ -65,19 +66,30 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     clip_value: float | None = None  # SB3 clip_range_vf; None = no value clipping
-    ent_coef: float = 0.001  # 0.01 (paper) x reward_scale: the same balance as SB3's
+    ent_coef: float = 0.001  # a tenth of the paper's 0.01 (see the module docstring)
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     adam_eps: float = 1e-5
     lr_start: float = 3e-4
     lr_end: float = 0.5e-4
-    lr_horizon: float = 5e7  # [env steps] where the linear schedule reaches lr_end
+    lr_horizon: float = 5e7  # [env steps] where the rate reaches lr_end; 0: total_steps
     normalize_advantage: bool = True
     reward_scale: float = 0.1  # rewards multiplied by this for the learner only
     # Network.
     trunk: tuple[int, ...] = (128, 128)
     value_layers: tuple[int, ...] = (128,)
     log_std_init: float = 0.0
+    # Exploration (a4wd_jax.networks): where the Gaussian's spread comes from.
+    std_head: str = "parameter"  # "parameter" (SB3) | "network" (state-dependent)
+    use_sde: bool = False  # generalised state-dependent exploration (SB3 use_sde)
+    sde_sample_freq: int = -1  # agent steps between gSDE resamples; -1: per rollout
+    full_std: bool = True  # gSDE: one sigma per (feature, action component)
+    learn_features: bool = False  # gSDE: the spread's gradient reaches the trunk
+    # A ceiling on the Gaussian's std, linear in env steps from std_cap_start to
+    # std_cap_end over std_cap_horizon (0: total_steps); std_cap_start 0: none.
+    std_cap_start: float = 0.0
+    std_cap_end: float = 0.0
+    std_cap_horizon: float = 0.0
     # Action distribution and observation normalisation (a4wd_jax.distributions,
     # a4wd_jax.normalization).
     policy_dist: str = "clipped_gaussian"
@@ -85,7 +97,10 @@ class TrainConfig:
     # Run.
     total_steps: int = 20_000_000  # [env steps]
     seed: int = 0
-    eval_every: int = 500_000  # [env steps] deterministic evaluation lap
+    eval_every: int = 500_000  # [env steps] between evaluations (a4wd_jax.train)
+    eval_laps: int = 5  # deterministic laps per evaluation, starts offset laterally
+    eval_offset: float = 0.001  # [m] largest lateral start offset of those laps
+    eval_sampled_laps: int = 5  # sampled (exploring) laps per evaluation
     checkpoint_every: int = 50  # [iterations]
     iterations_per_call: int = 1  # iterations compiled into one call
 
@@ -97,6 +112,18 @@ class TrainConfig:
     @property
     def num_minibatches(self) -> int:
         return self.batch_size // self.minibatch_size
+
+    @property
+    def lr_steps(self) -> float:
+        """[env steps] the learning-rate schedule's horizon (``lr_horizon``, or the
+        run's budget where it is 0)."""
+        return float(self.lr_horizon or self.total_steps)
+
+    @property
+    def std_cap_steps(self) -> float:
+        """[env steps] the std ceiling's horizon (``std_cap_horizon`` or the
+        budget)."""
+        return float(self.std_cap_horizon or self.total_steps)
 
     @property
     def env_options(self) -> dict:
@@ -143,6 +170,7 @@ class TrainConfig:
             "eval_every",
             "checkpoint_every",
             "iterations_per_call",
+            "eval_laps",
         )
         for name in positive:
             value = getattr(self, name)
@@ -164,11 +192,15 @@ class TrainConfig:
             "finish_distance",
             "time_limit",
             "log_std_init",
+            "std_cap_start",
+            "std_cap_end",
+            "std_cap_horizon",
+            "eval_offset",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ValueError(f"{name} must be a number, got {value!r}")
-        for name in ("seed", "stagger_steps"):
+        for name in ("seed", "stagger_steps", "sde_sample_freq", "eval_sampled_laps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -212,9 +244,66 @@ class TrainConfig:
                 raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
         if self.stagger_steps < 0:
             raise ValueError(f"stagger_steps must be >= 0, got {self.stagger_steps}")
-        if not (self.lr_start > 0 and self.lr_end > 0 and self.lr_horizon > 0):
-            raise ValueError("lr_start, lr_end and lr_horizon must be positive")
+        if not (self.lr_start > 0 and self.lr_end > 0 and self.lr_horizon >= 0):
+            raise ValueError(
+                "lr_start and lr_end must be positive and lr_horizon >= 0 (0: the "
+                "run's total_steps)"
+            )
+        self._validate_exploration()
         return self
+
+    def _validate_exploration(self) -> None:
+        """The exploration fields: each option with the distributions it fits."""
+        if self.std_head not in ("parameter", "network"):
+            raise ValueError(
+                f"std_head must be 'parameter' or 'network', got {self.std_head!r}"
+            )
+        if self.std_head == "network" and self.policy_dist not in GAUSSIAN:
+            raise ValueError(
+                f"std_head='network' needs a Gaussian policy_dist {GAUSSIAN}, got "
+                f"{self.policy_dist!r} (brax_tanh_normal and beta take their spread "
+                "from the network already)"
+            )
+        for name in ("use_sde", "full_std", "learn_features"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"{name} must be true or false, got {getattr(self, name)!r}"
+                )
+        if self.use_sde:
+            if self.policy_dist not in ("clipped_gaussian", "unclipped_gaussian"):
+                raise ValueError(
+                    "use_sde needs policy_dist 'clipped_gaussian' or "
+                    f"'unclipped_gaussian' (SB3 without squash_output), got "
+                    f"{self.policy_dist!r}"
+                )
+            if self.std_head != "parameter":
+                raise ValueError(
+                    "use_sde sets the spread itself: std_head must be 'parameter'"
+                )
+        if self.sde_sample_freq == 0 or self.sde_sample_freq < -1:
+            raise ValueError(
+                "sde_sample_freq must be -1 (once per rollout) or a positive number "
+                f"of agent steps, got {self.sde_sample_freq}"
+            )
+        cap = (self.std_cap_start, self.std_cap_end, self.std_cap_horizon)
+        if any(c < 0 for c in cap):
+            raise ValueError(f"std_cap_start/end/horizon must be >= 0, got {cap}")
+        if self.std_cap_start > 0:
+            if not self.std_cap_end > 0:
+                raise ValueError("std_cap_end must be > 0 where std_cap_start is set")
+            if self.policy_dist not in GAUSSIAN or self.use_sde:
+                raise ValueError(
+                    f"a std ceiling needs a Gaussian policy_dist {GAUSSIAN} without "
+                    f"use_sde, got {self.policy_dist!r}, use_sde={self.use_sde}"
+                )
+        elif self.std_cap_end > 0:
+            raise ValueError("std_cap_end is set but std_cap_start is 0 (no ceiling)")
+        if self.eval_sampled_laps < 0:
+            raise ValueError(
+                f"eval_sampled_laps must be >= 0, got {self.eval_sampled_laps}"
+            )
+        if not self.eval_offset >= 0:
+            raise ValueError(f"eval_offset must be >= 0 [m], got {self.eval_offset}")
 
     def to_json(self) -> str:
         return json.dumps(

@@ -21,8 +21,10 @@ Kinds (``TrainConfig.policy_dist``):
     first trainer did so; Eq. 2 taken literally then rewards |a| = 3, pulling the
     means into saturation). Deterministic action: the mean itself (the env clips it
     for the car and charges Eq. 2 on it, as that trainer's evaluation laps did).
-``tanh_gaussian`` (brax's PPO convention)
-    ``a = tanh(u)``, ``u ~ N(mean, sigma)``. The pre-squash ``u`` is stored
+``tanh_gaussian`` (brax's squash and entropy estimate, SB3's spread)
+    ``a = tanh(u)``, ``u ~ N(mean, sigma)`` with sigma from the head's log-std half
+    (a state-independent parameter unless ``std_head="network"``; brax's own
+    distribution is ``brax_tanh_normal``). The pre-squash ``u`` is stored
     (``atanh(+-1)`` is infinite). ``log p(a) = log N(u) - sum log(1 - tanh(u)^2)``
     with the stable form ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2 u))``.
     The squashed distribution's entropy has no closed form; as brax
@@ -31,6 +33,11 @@ Kinds (``TrainConfig.policy_dist``):
     ``u_s`` drawn by reparameterisation (so the estimate has a gradient). Using
     ``H(u)`` instead would reward growing sigma, which squashes every sample to +-1
     (bang-bang). Deterministic action: ``tanh(mean)``.
+``brax_tanh_normal`` (brax's ``NormalTanhDistribution``, its PPO's default)
+    ``tanh_gaussian`` with the scale taken from the network:
+    ``sigma = softplus(raw) + 0.001`` (brax's ``min_std``), ``raw`` the head's second
+    half, state-dependent. The same stored sample, log-probability, entropy estimate
+    and deterministic action as ``tanh_gaussian``.
 ``beta`` (Chou, Maturana and Scherer, ICML 2017)
     ``a = 2 x - 1``, ``x ~ Beta(alpha, beta)`` with ``alpha, beta = 1 + softplus(z)``
     (state-dependent, both >= 1: unimodal, finite density at the bounds). Samples are
@@ -52,7 +59,16 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import betaln, digamma
 
-KINDS = ("clipped_gaussian", "unclipped_gaussian", "tanh_gaussian", "beta")
+KINDS = (
+    "clipped_gaussian",
+    "unclipped_gaussian",
+    "tanh_gaussian",
+    "brax_tanh_normal",
+    "beta",
+)
+GAUSSIAN = ("clipped_gaussian", "unclipped_gaussian", "tanh_gaussian")  # log-std head
+TANH = ("tanh_gaussian", "brax_tanh_normal")  # a = tanh(u)
+BRAX_MIN_STD = 1e-3  # brax's NormalTanhDistribution min_std
 BETA_EPS = 1e-6  # samples of x ~ Beta are kept inside (eps, 1 - eps)
 SATURATED = 0.99  # |a| above this counts as a saturated (bang-bang) action
 
@@ -71,6 +87,15 @@ def split_head(head: jax.Array) -> tuple[jax.Array, jax.Array]:
     raw alpha and beta)."""
     a = head.shape[-1] // 2
     return head[..., :a], head[..., a:]
+
+
+def gaussian_params(kind: str, head: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(mean, log_std)`` of a Gaussian kind's head (of the pre-squash ``u`` for
+    the tanh kinds); ``brax_tanh_normal``'s scale is ``softplus(raw) + 0.001``."""
+    mean, second = split_head(head)
+    if kind == "brax_tanh_normal":
+        return mean, jnp.log(jax.nn.softplus(second) + BRAX_MIN_STD)
+    return mean, second
 
 
 # Diagonal Gaussian and the tanh squash: the building blocks.
@@ -128,7 +153,7 @@ def sample(kind: str, head: jax.Array, key: jax.Array) -> jax.Array:
         x01 = jax.random.beta(key, alpha, beta, dtype=head.dtype)
         x01 = jnp.clip(x01, BETA_EPS, 1.0 - BETA_EPS)
         return 2.0 * x01 - 1.0
-    mean, log_std = split_head(head)
+    mean, log_std = gaussian_params(kind, head)
     return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
 
 
@@ -136,7 +161,7 @@ def to_action(kind: str, x: jax.Array) -> jax.Array:
     """The env action of a stored sample."""
     if kind == "clipped_gaussian":
         return jnp.clip(x, -1.0, 1.0)
-    if kind == "tanh_gaussian":
+    if kind in TANH:
         return jnp.tanh(x)
     return x
 
@@ -152,9 +177,9 @@ def log_prob(kind: str, head: jax.Array, x: jax.Array) -> jax.Array:
         alpha, beta = beta_params(head)
         x01 = jnp.clip(0.5 * (x + 1.0), BETA_EPS, 1.0 - BETA_EPS)
         return jnp.sum(beta_log_prob(x01, alpha, beta) - _LOG_2, axis=-1)
-    mean, log_std = split_head(head)
+    mean, log_std = gaussian_params(kind, head)
     lp = gaussian_log_prob(x, mean, log_std)
-    if kind == "tanh_gaussian":
+    if kind in TANH:
         lp = lp - jnp.sum(tanh_log_det(x), axis=-1)
     return lp
 
@@ -163,14 +188,14 @@ def entropy(kind: str, head: jax.Array, key: jax.Array) -> jax.Array:
     """Entropy of the distribution of the env action (``[...]``).
 
     Exact for the Gaussians (of the unclipped sample, as SB3) and for ``beta``; a
-    one-sample, reparameterised estimate for ``tanh_gaussian`` (``key`` draws it).
+    one-sample, reparameterised estimate for the tanh kinds (``key`` draws it).
     """
     if kind == "beta":
         alpha, beta = beta_params(head)
         return jnp.sum(beta_entropy(alpha, beta) + _LOG_2, axis=-1)
-    mean, log_std = split_head(head)
+    mean, log_std = gaussian_params(kind, head)
     h = gaussian_entropy(log_std)
-    if kind == "tanh_gaussian":
+    if kind in TANH:
         u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
         h = h + jnp.sum(tanh_log_det(u), axis=-1)
     return h
@@ -208,5 +233,5 @@ def action_std(kind: str, head: jax.Array) -> jax.Array:
         alpha, beta = beta_params(head)
         total = alpha + beta
         return 2.0 * jnp.sqrt(alpha * beta / (total * total * (total + 1.0)))
-    _, log_std = split_head(head)
+    _, log_std = gaussian_params(kind, head)
     return jnp.exp(log_std)

@@ -448,6 +448,22 @@ def reset(
         v_lim = jnp.sqrt(config.random_lateral_accel / jnp.maximum(kappa, 1e-6))
         v_lim = jnp.minimum(v_lim, config.random_max_speed)
         v0 = jax.random.uniform(k_v, (), jnp.float32) * v_lim
+    return start_state(params, track, config, s0, d0, dh, v0)
+
+
+def start_state(
+    params: dynamics.VehicleParams,
+    track: trk.Track,
+    config: EnvConfig,
+    s0: jax.Array,
+    d0: jax.Array,
+    dh: jax.Array,
+    v0: jax.Array,
+) -> State:
+    """An episode's first state with the CG at arc length ``s0`` [m], lateral offset
+    ``d0`` [m] (left positive), heading error ``dh`` [rad] and forward speed ``v0``
+    [m/s] (float32 scalars). :func:`reset` draws these; an evaluation offsets a
+    standing start by a millimetre with them."""
     # Centre-line point and direction at s0 from the segment it lies on.
     i = jnp.floor(jnp.mod(s0, track.length) / track.spacing).astype(jnp.int32)
     j = (i + 1) % track.n

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from a4wd_jax import distributions as dist
+from a4wd_jax import networks
 from a4wd_jax import normalization as obs_norm
 from a4wd_jax.pytree import pytree_dataclass
 
@@ -76,10 +77,43 @@ def learning_rate(env_steps: jax.Array, config) -> jax.Array:
 
     Args:
       env_steps: env steps done before the current iteration.
-      config: needs ``lr_start``, ``lr_end``, ``lr_horizon``.
+      config: needs ``lr_start``, ``lr_end``, ``lr_steps`` (``lr_horizon``, or the
+        run's ``total_steps`` where that is 0).
     """
-    remaining = jnp.clip(1.0 - env_steps / config.lr_horizon, 0.0, 1.0)
+    remaining = jnp.clip(1.0 - env_steps / config.lr_steps, 0.0, 1.0)
     return config.lr_end + (config.lr_start - config.lr_end) * remaining
+
+
+def std_cap(env_steps: jax.Array, config) -> jax.Array:
+    """[-] the ceiling on the Gaussian's std after ``env_steps``: linear from
+    ``std_cap_start`` to ``std_cap_end`` over ``std_cap_steps``, then constant
+    (``inf`` where no ceiling is set)."""
+    if not config.std_cap_start:
+        return jnp.asarray(jnp.inf, jnp.float32)
+    progress = jnp.clip(env_steps / config.std_cap_steps, 0.0, 1.0)
+    start, end = config.std_cap_start, config.std_cap_end
+    return jnp.asarray(start + (end - start) * progress, jnp.float32)
+
+
+def with_std_cap(apply_fn, cap: jax.Array, config):
+    """``apply_fn`` whose Gaussian log-std half is at most ``log(cap)``.
+
+    The ceiling is constant within an iteration (the rollout and the update see the
+    same distribution, so the probability ratio stays exact); where it binds, the
+    log-std's gradient is zero and the spread follows the schedule. Identity where
+    no ceiling is set.
+    """
+    if not config.std_cap_start:
+        return apply_fn
+    log_cap = jnp.log(cap)
+
+    def apply(params, obs, **kwargs):
+        out = apply_fn(params, obs, **kwargs)
+        mean, log_std = dist.split_head(out[0])
+        head = jnp.concatenate([mean, jnp.minimum(log_std, log_cap)], -1)
+        return (head, *out[1:])
+
+    return apply
 
 
 def make_optimizer(config) -> optax.GradientTransformation:
@@ -297,14 +331,23 @@ def observe(stats: obs_norm.RunningStats, obs: jax.Array, config) -> jax.Array:
     return obs_norm.normalize(stats, obs) if config.normalize_obs else obs
 
 
-def act(apply_fn, params, obs: jax.Array, key, config):
+def act(apply_fn, params, obs: jax.Array, key, config, sde_matrices=None):
     """Sample the policy on (already normalised) ``obs``.
+
+    With ``use_sde`` the sample is ``mean + z @ E`` (:func:`a4wd_jax.networks.
+    sde_noise`) with the env's exploration matrix ``sde_matrices [B, L, A]`` (``key``
+    unused), else a draw of the distribution.
 
     Returns:
       (stored sample [B, A], env action [B, A], log pi [B], value [B], head).
     """
-    head, value = apply_fn(params, obs)
-    x = dist.sample(config.policy_dist, head, key)
+    if config.use_sde:
+        head, value, latent = apply_fn(params, obs, with_latent=True)
+        mean, _ = dist.split_head(head)
+        x = mean + networks.sde_noise(latent, sde_matrices)
+    else:
+        head, value = apply_fn(params, obs)
+        x = dist.sample(config.policy_dist, head, key)
     return (
         x,
         dist.to_action(config.policy_dist, x),
@@ -312,6 +355,34 @@ def act(apply_fn, params, obs: jax.Array, key, config):
         value,
         head,
     )
+
+
+class SdeNoise:
+    """The gSDE exploration matrices of a batch of envs: drawn by :meth:`start`,
+    redrawn every ``sde_sample_freq`` agent steps by :meth:`at` (SB3
+    ``reset_noise``: at the start of each rollout and every ``sde_sample_freq``
+    steps within it). ``None`` stands for them without ``use_sde``."""
+
+    def __init__(self, params, action_size: int, n: int, config):
+        self.params, self.action_size, self.n = params, action_size, n
+        self.freq = config.sde_sample_freq
+        self.enabled = config.use_sde
+
+    def start(self, key):
+        if not self.enabled:
+            return None
+        return networks.sde_matrices(self.params, self.action_size, key, self.n)
+
+    def at(self, matrices, t, key):
+        """The matrices for step ``t`` of a rollout (redrawn where ``t`` is a
+        positive multiple of ``sde_sample_freq``)."""
+        if not self.enabled or self.freq <= 0:
+            return matrices
+        return jax.lax.cond(
+            (t > 0) & (t % self.freq == 0),
+            lambda: self.start(key),
+            lambda: matrices,
+        )
 
 
 def action_stats(head: jax.Array, action: jax.Array, config) -> dict:
@@ -336,12 +407,22 @@ def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_ide
       sums over the rollout and the action statistics of :func:`action_stats`).
     """
 
-    def body(carry, k):
-        state, stats = carry
+    noise = SdeNoise(params, env.action_size, env_state.obs.shape[0], config)
+    k_noise = None
+    if config.use_sde:  # (the key stream without gSDE is as it always was)
+        k_noise, key = jax.random.split(key)
+
+    def body(carry, xs):
+        state, stats, matrices = carry
+        t, k = xs
+        k_act, k_sde = jax.random.split(k) if config.use_sde else (k, None)
+        matrices = noise.at(matrices, t, k_sde)
         if config.normalize_obs:
             stats = obs_norm.update(stats, state.obs)
         obs = observe(stats, state.obs, config)
-        sample, action, log_prob, value, head = act(apply_fn, params, obs, k, config)
+        sample, action, log_prob, value, head = act(
+            apply_fn, params, obs, k_act, config, matrices
+        )
         nxt = shard(env.step(state, action))
         truncated = nxt.info["truncation"] * nxt.done
         # V(final_obs) only matters on truncated steps: skip the forward pass otherwise.
@@ -354,12 +435,12 @@ def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_ide
         reward = bootstrap_truncation(reward, truncated, final_value, config.gamma)
         tr = Transition(obs, sample, log_prob, value, reward, nxt.done, nxt.reward)
         stats_t = _episode_stats(nxt, nxt.done) | action_stats(head, action, config)
-        return (nxt, stats), (tr, stats_t)
+        return (nxt, stats, matrices), (tr, stats_t)
 
     keys = jax.random.split(key, config.rollout_steps)
-    (env_state, obs_stats), (transitions, stats) = jax.lax.scan(
-        body, (env_state, obs_stats), keys
-    )
+    xs = (jnp.arange(config.rollout_steps), keys)
+    carry = (env_state, obs_stats, noise.start(k_noise))
+    (env_state, obs_stats, _), (transitions, stats) = jax.lax.scan(body, carry, xs)
     last_value = apply_fn(params, observe(obs_stats, env_state.obs, config))[1]
     reduce = {"policy_std": jnp.mean, "saturated": jnp.mean}
     stats = {
@@ -374,8 +455,10 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
 
     def iteration(ts: TrainState):
         key, k_roll, k_upd = jax.random.split(ts.key, 3)
+        cap = std_cap(ts.env_steps, config)
+        apply = with_std_cap(apply_fn, cap, config)
         env_state, obs_stats, tr, last_value, stats = rollout(
-            env, apply_fn, ts.params, ts.env_state, ts.obs_stats, k_roll, config, shard
+            env, apply, ts.params, ts.env_state, ts.obs_stats, k_roll, config, shard
         )
         advantage, returns = compute_gae(
             tr.reward, tr.value, tr.done, last_value, config.gamma, config.gae_lambda
@@ -392,11 +475,12 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
             lambda x: x.reshape((config.batch_size,) + x.shape[2:]), data
         )
         params, opt_state, metrics = update(
-            ts.params, ts.opt_state, data, k_upd, apply_fn, optimizer, config, shard
+            ts.params, ts.opt_state, data, k_upd, apply, optimizer, config, shard
         )
         metrics = {
             **metrics,
             **stats,
+            **({"std_cap": cap} if config.std_cap_start else {}),
             "learning_rate": learning_rate(ts.env_steps + config.batch_size, config),
             "reward_mean": jnp.mean(tr.env_reward),
             "value_mean": jnp.mean(tr.value) / config.reward_scale,
@@ -430,11 +514,17 @@ def stagger(env, apply_fn, params, env_state, obs_stats, key, config, shard=_ide
     n = env_state.obs.shape[0]
     k_off, k_act = jax.random.split(key)
     offset = jax.random.randint(k_off, (n,), 0, steps)
+    apply_fn = with_std_cap(apply_fn, std_cap(0, config), config)
+    matrices = None
+    if config.use_sde:  # one exploration matrix per env for the whole stagger
+        k_off, k_sde = jax.random.split(k_off)
+        offset = jax.random.randint(k_off, (n,), 0, steps)
+        matrices = networks.sde_matrices(params, env.action_size, k_sde, n)
 
     def body(state, x):
         t, k = x
         obs = observe(obs_stats, state.obs, config)
-        action = act(apply_fn, params, obs, k, config)[1]
+        action = act(apply_fn, params, obs, k, config, matrices)[1]
         nxt = shard(env.step(state, action))
         move = t >= offset
 

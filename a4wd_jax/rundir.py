@@ -63,7 +63,14 @@ OWNED = frozenset(
     }
 )
 # Fields a resumed run may change: they steer the host loop, not the computation.
-RESUMABLE = ("total_steps", "eval_every", "checkpoint_every")
+RESUMABLE = (
+    "total_steps",
+    "eval_every",
+    "checkpoint_every",
+    "eval_laps",
+    "eval_offset",
+    "eval_sampled_laps",
+)
 PACKAGES = ("a4wd_jax", "jax", "jaxlib", "flax", "optax", "brax", "numpy")
 
 

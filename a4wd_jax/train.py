@@ -47,6 +47,7 @@ from jax.sharding import PartitionSpec as P
 from a4wd_jax import analysis, ppo, rundir, wrappers, xla_cache
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import distributions as dist
+from a4wd_jax import env as env_mod
 from a4wd_jax import normalization as obs_norm
 from a4wd_jax.cars import KINDS as CAR_KINDS
 from a4wd_jax.config import PRESETS, TrainConfig, preset
@@ -63,9 +64,7 @@ class TrainingError(RuntimeError):
 
 def build_env(config: TrainConfig):
     """The single env (for evaluation) and the batched auto-resetting one."""
-    from a4wd_jax.env import make_env
-
-    env = make_env(**config.env_options)
+    env = env_mod.make_env(**config.env_options)
     return env, wrappers.wrap(env, config.num_envs)
 
 
@@ -76,6 +75,10 @@ def build_model(config: TrainConfig, action_size: int) -> ActorCritic:
         value_layers=tuple(config.value_layers),
         log_std_init=config.log_std_init,
         policy_dist=config.policy_dist,
+        std_head=config.std_head,
+        use_sde=config.use_sde,
+        full_std=config.full_std,
+        learn_features=config.learn_features,
     )
 
 
@@ -121,6 +124,7 @@ class Trainer:
         self._chunk = jax.jit(chunk, donate_argnums=0)
         self._init = jax.jit(self._init_state)
         self._eval = jax.jit(self._eval_lap)
+        self._eval_policy = jax.jit(self._policy_laps)
 
     def _init_state(self, key):
         config = self.config
@@ -190,6 +194,112 @@ class Trainer:
 
         return wrappers.run_episode(self.env, act, key)
 
+    def eval_offsets(self) -> np.ndarray:
+        """[m] the lateral start offsets of an evaluation's deterministic laps: 0
+        first (the unperturbed lap), then ``eval_laps - 1`` offsets evenly spread
+        over ``+-eval_offset``."""
+        k, delta = self.config.eval_laps, self.config.eval_offset
+        rest = np.linspace(-delta, delta, k - 1) if k > 2 else [delta] * (k - 1)
+        return np.asarray([0.0, *rest], np.float32)
+
+    def _policy_laps(self, params, obs_stats, cap, key):
+        """The laps of :meth:`evaluate_policy` in one vmapped scan.
+
+        Lap ``i < eval_laps`` drives the deterministic action from a standing start
+        offset laterally by ``eval_offsets()[i]``; the ``eval_sampled_laps`` after
+        them drive the policy's samples (the training distribution: the std ceiling
+        ``cap`` of the current step, gSDE matrices redrawn as in the rollout) from
+        the unperturbed start.
+
+        Returns:
+          (telemetry, metrics, alive, std, saturated), each ``[laps, T, ...]``.
+        """
+        config, env = self.config, self.env
+        apply = ppo.with_std_cap(self.model.apply, cap, config)
+        offsets = jnp.asarray(self.eval_offsets())
+        n_det, n_sampled = config.eval_laps, config.eval_sampled_laps
+        d0 = jnp.concatenate([offsets, jnp.zeros(n_sampled, jnp.float32)])
+        sampled = jnp.arange(n_det + n_sampled) >= n_det
+        keys = jax.random.split(key, n_det + n_sampled)
+        every = config.sde_sample_freq if config.sde_sample_freq > 0 else None
+        every = every or config.rollout_steps
+
+        def lap(d, is_sampled, k):
+            zero = jnp.float32(0.0)
+            start = env_mod.start_state(
+                env.params, env.track, env.config, zero, d, zero, zero
+            )
+            noise = ppo.SdeNoise(params, env.action_size, 1, config)
+            k_noise, k_steps = jax.random.split(k)
+
+            def body(carry, xs):
+                state, finished, matrices = carry
+                t, kt = xs
+                k_act, k_sde = jax.random.split(kt)
+                if config.use_sde:
+                    matrices = jax.lax.cond(
+                        (t > 0) & (t % every == 0),
+                        lambda: noise.start(k_sde),
+                        lambda: matrices,
+                    )
+                obs = ppo.observe(obs_stats, state.obs, config)[None]
+                x, action, _, _, head = ppo.act(
+                    apply, params, obs, k_act, config, matrices
+                )
+                mode = dist.mode_action(config.policy_dist, head)
+                action = jnp.where(is_sampled, action, mode)[0]
+                nxt = env.step(state, action)
+                nxt = jax.tree_util.tree_map(
+                    lambda a, b: jnp.where(finished, b, a), nxt, state
+                )
+                alive = ~finished
+                record = (
+                    nxt.info["telemetry"],
+                    nxt.metrics,
+                    alive,
+                    dist.action_std(config.policy_dist, head)[0],
+                    jnp.abs(action) > dist.SATURATED,
+                )
+                return (nxt, finished | (nxt.done > 0), matrices), record
+
+            steps = env.episode_length
+            xs = (jnp.arange(steps), jax.random.split(k_steps, steps))
+            carry = (start, jnp.asarray(False), noise.start(k_noise))
+            return jax.lax.scan(body, carry, xs)[1]
+
+        return jax.vmap(lap)(d0, sampled, keys)
+
+    def evaluate_policy(self, params, obs_stats, env_steps: int = 0, seed: int = 0):
+        """An evaluation during training (the laps of :meth:`_policy_laps`).
+
+        Returns:
+          {"telemetry": the unperturbed deterministic lap's (numpy), "summary": that
+          lap's :func:`episode_result` summary plus the robust figures of
+          :func:`evaluation_summary`}.
+        """
+        cap = ppo.std_cap(jnp.asarray(env_steps, jnp.float32), self.config)
+        out = self._eval_policy(params, obs_stats, cap, jax.random.PRNGKey(seed))
+        telemetry, metrics, alive, std, saturated = jax.device_get(out)
+        laps = [
+            episode_result(
+                self.env,
+                {k: v[i] for k, v in telemetry.items()},
+                {k: v[i] for k, v in metrics.items()},
+                alive[i],
+                usage=i == 0,
+            )
+            for i in range(alive.shape[0])
+        ]
+        summary = evaluation_summary(
+            [lap["summary"] for lap in laps],
+            self.config.eval_laps,
+            self.eval_offsets(),
+            std[0][alive[0]],
+            saturated[self.config.eval_laps :][alive[self.config.eval_laps :]],
+            self.env.action_names,
+        )
+        return {"telemetry": laps[0]["telemetry"], "summary": summary}
+
     def turns(self):
         """The track's turns for lap analysis (brondehach's table, else detected)."""
         return track_turns(self.env.track)
@@ -216,10 +326,10 @@ def track_turns(track) -> tuple:
     return analysis.turns_for(track.name, a["curvature"], length), length
 
 
-def episode_result(env, telemetry, metrics, alive) -> dict:
+def episode_result(env, telemetry, metrics, alive, usage: bool = True) -> dict:
     """Telemetry (the steps that count, numpy) and summary of one episode of ``env``
     (:func:`a4wd_jax.wrappers.run_episode`'s output): finished, lap time, distance,
-    steps, termination reason, and the wheel-usage figures of
+    steps, termination reason, and (``usage``) the wheel-usage figures of
     :func:`a4wd_jax.analysis.wheel_usage_row`."""
     keep = np.asarray(alive, bool)
     telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
@@ -233,13 +343,81 @@ def episode_result(env, telemetry, metrics, alive) -> dict:
         "steps": int(keep.sum()),
         "reason": reasons[0] if reasons else "time_limit",
     }
-    if keep.any():
+    if keep.any() and usage:
         turns, length = track_turns(env.track)
         labels = analysis.label_phases(telemetry, turns, length)
         wheel_y = np.asarray(env.params.wheel_y)
         usage = analysis.wheel_usage(telemetry, labels, wheel_y)
         summary.update(analysis.wheel_usage_row(usage))
     return {"telemetry": telemetry, "summary": summary}
+
+
+def median_lap(laps: list[dict]) -> float:
+    """[s] the median lap time of ``laps`` (summaries), an unfinished lap counting as
+    infinitely slow: finite only when more than half finished (inf for none)."""
+    times = sorted(x["lap_time"] if x["finished"] else math.inf for x in laps)
+    if not times:
+        return math.inf
+    n = len(times)
+    mid = times[(n - 1) // 2 : n // 2 + 1]
+    return float(sum(mid) / len(mid)) if all(map(math.isfinite, mid)) else math.inf
+
+
+def evaluation_summary(laps, n_det, offsets, std, saturated, names) -> dict:
+    """The summary of one evaluation: the unperturbed lap's own fields, and
+
+    * ``laps``: every deterministic lap (offset [m], finished, lap time, distance,
+      reason); ``lap_time_median`` (:func:`median_lap`: what "best" ranks),
+      ``finish_rate`` and ``lap_spread`` (slowest minus fastest finished lap);
+    * ``sampled_laps``, ``lap_time_sampled`` (their median), ``sampled_finish_rate``
+      and ``sampled_gap`` (``lap_time_sampled / lap_time_median - 1``);
+    * ``eval_std_<name>``: the policy's spread per action component, averaged over
+      the unperturbed lap's steps; ``eval_saturated_<name>``: the share of the
+      sampled laps' env actions with ``|a| > 0.99``.
+
+    Args:
+      laps: :func:`episode_result` summaries, the ``n_det`` deterministic laps
+        first. offsets: their start offsets. std: ``[T, A]`` of the unperturbed
+        lap. saturated: ``[N, A]`` booleans of the sampled laps' steps.
+      names: the action's component names.
+    """
+    det, smp = laps[:n_det], laps[n_det:]
+    keys = ("finished", "lap_time", "distance", "reason")
+    summary = dict(det[0])
+    summary["laps"] = [
+        {"offset": float(o), **{k: lap[k] for k in keys}}
+        for o, lap in zip(offsets, det, strict=True)
+    ]
+    summary["sampled_laps"] = [{k: lap[k] for k in keys} for lap in smp]
+    finished = [lap["lap_time"] for lap in det if lap["finished"]]
+    summary["lap_time_median"] = median_lap(det)
+    summary["finish_rate"] = len(finished) / len(det)
+    summary["lap_spread"] = max(finished) - min(finished) if finished else math.nan
+    summary["lap_time_sampled"] = median_lap(smp) if smp else math.nan
+    summary["sampled_finish_rate"] = (
+        sum(lap["finished"] for lap in smp) / len(smp) if smp else math.nan
+    )
+    gap = summary["lap_time_sampled"] / summary["lap_time_median"] - 1.0
+    summary["sampled_gap"] = gap if math.isfinite(gap) else math.nan
+    std = np.asarray(std).reshape(-1, len(names))
+    sat = np.asarray(saturated).reshape(-1, len(names))
+    for j, name in enumerate(names):
+        summary[f"eval_std_{name}"] = float(std[:, j].mean()) if len(std) else math.nan
+        summary[f"eval_saturated_{name}"] = (
+            float(sat[:, j].mean()) if len(sat) else math.nan
+        )
+    return summary
+
+
+EVALUATION_KEYS = (
+    "lap_time_exploited",
+    "eval_distance",
+    "lap_time_median",
+    "finish_rate",
+    "lap_spread",
+    "lap_time_sampled",
+    "sampled_gap",
+)  # the evaluation columns of a metrics row (with eval_std_*, eval_saturated_*)
 
 
 # ------------------------------------------------------------------------------------
@@ -289,18 +467,23 @@ def best_for_resume(run_dir: Path, env_steps: int) -> float:
     return best_lap(run_dir)
 
 
-def no_evaluation() -> dict:
-    """The evaluation columns of a metrics row before the first evaluation lap."""
-    keys = ("lap_time_exploited", "eval_distance", *analysis.WHEEL_USAGE_KEYS)
+def no_evaluation(names=()) -> dict:
+    """The evaluation columns of a metrics row before the first evaluation
+    (``names``: the action's components, for the per-component columns)."""
+    per = [f"eval_{what}_{n}" for what in ("std", "saturated") for n in names]
+    keys = (*EVALUATION_KEYS, *per, *analysis.WHEEL_USAGE_KEYS)
     return dict.fromkeys(keys, float("nan"))
 
 
 def best_lap(run_dir: Path) -> float:
-    """[s] the lap time of ``run_dir``'s best-lap policy (inf if there is none)."""
+    """[s] the lap of ``run_dir``'s best policy (inf if there is none): its
+    evaluation's median lap (``lap_time_median``), or the single lap of a run
+    evaluated before evaluations drove several."""
     path = run_dir / BEST_POLICY
     if not path.exists():
         return math.inf
-    lap = ckpt.policy_meta(path).get("lap_time")
+    meta = ckpt.policy_meta(path)
+    lap = meta.get("lap_time_median", meta.get("lap_time"))
     return math.inf if lap is None else float(lap)
 
 
@@ -400,24 +583,31 @@ def _row(it_metrics: dict, i: int, iteration: int, env_steps: int, names) -> dic
 
 
 def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
-    """One deterministic lap during training: telemetry, summary, best-lap policy.
+    """One evaluation during training (:meth:`Trainer.evaluate_policy`): telemetry,
+    summary, best policy.
 
-    Writes ``evals/step_<env steps>.npz`` and a line of ``evals/summary.jsonl``, and
-    exports the policy to ``best_policy.msgpack`` when the lap finished faster than
-    ``best["lap_time"]`` (updated). Every process drives the lap (the parameters are
-    global arrays); only process 0 writes.
+    Writes the unperturbed lap's telemetry to ``evals/step_<env steps>.npz`` and a
+    line of ``evals/summary.jsonl``, and exports the policy to
+    ``best_policy.msgpack`` when the median of the deterministic laps
+    (``lap_time_median``; finite when most finished) beats ``best["lap_time"]``
+    (updated). Every process drives the laps (the parameters are global arrays);
+    only process 0 writes.
 
     Returns:
       The evaluation columns of the metrics rows (:func:`no_evaluation`'s keys).
     """
-    lap = trainer.evaluate(ts.params, ts.obs_stats)
-    s = lap["summary"]
     steps = int(ts.env_steps)
+    lap = trainer.evaluate_policy(ts.params, ts.obs_stats, env_steps=steps)
+    s = lap["summary"]
     record = {"env_steps": steps, "iteration": int(ts.iteration), **s}
-    if s["finished"] and s["lap_time"] < best["lap_time"]:
-        best["lap_time"] = s["lap_time"]
+    if math.isfinite(s["lap_time_median"]) and s["lap_time_median"] < best["lap_time"]:
+        best["lap_time"] = s["lap_time_median"]
         ckpt.export_policy(
-            run_dir / BEST_POLICY, ts.params, ts.obs_stats, trainer.config, record
+            run_dir / BEST_POLICY,
+            ts.params,
+            ts.obs_stats,
+            trainer.config,
+            record,
         )
     if jax.process_index() == 0:
         analysis.save_telemetry(
@@ -428,10 +618,11 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
         with open(run_dir / "evals" / "summary.jsonl", "a") as f:
             line = json.dumps(analysis.json_safe(record), allow_nan=False)
             f.write(line + "\n")
-    out = no_evaluation()
+    out = no_evaluation(trainer.env.action_names)
     out.update({k: s[k] for k in out if k in s})
     out["lap_time_exploited"] = s["lap_time"]
     out["eval_distance"] = s["distance"]
+    out["lap_time_median"] = s["lap_time_median"]
     return out
 
 
@@ -462,7 +653,7 @@ def restore(trainer: Trainer, run: rundir.RunDir, command=None):
     check_best_files(run.path)
     run.record_resume(config, iteration, steps, command)
     run.trim(iteration, steps)
-    exploited = no_evaluation()
+    exploited = no_evaluation(trainer.env.action_names)
     saved = meta.get("last_evaluation", meta.get("exploited", {}))
     saved = dict(saved) if isinstance(saved, dict) else {}
     eval_steps = saved.pop("env_steps", None)
@@ -544,7 +735,7 @@ def _train(config, run, resume, progress, stop, trainer, command, overwrite):
     else:
         run.create(config, command, overwrite)
         ts = trainer.init(config.seed)
-        exploited = no_evaluation()
+        exploited = no_evaluation(trainer.env.action_names)
         log = MetricsLog(run.path)
         last_good = None
         best = {"lap_time": math.inf}

@@ -107,6 +107,34 @@ def campaign_runs(budget: int, dist: str, norm: bool, cars) -> list[Run]:
     return out
 
 
+# The levers of the learner (issue 22; RESULTS.md §4 states the design and the
+# criterion before any run): one change at a time from the cpu preset, each on every
+# car with seeds 0 and 1 at LEVERS_BUDGET env steps, in this order (the most
+# promising first, so that a stage cut short still answers the main question).
+LEVERS_BUDGET = 40_000_000
+LEVERS_SEEDS = (0, 1)
+LEVERS_CARS = ("active", "passive", "fixed_split")
+LEVERS = {
+    "gsde": dict(use_sde=True),
+    "stdcap": dict(std_cap_start=1.0, std_cap_end=0.1),
+    "baseline": {},
+    "wide": dict(trunk=(256, 256), value_layers=(256,)),
+}
+
+
+def levers_runs(budget: int, options=None) -> list[Run]:
+    """The one-at-a-time stage: option x seed x car, options in LEVERS's order."""
+    out = []
+    for option in options or LEVERS:
+        for seed in LEVERS_SEEDS:
+            for car in LEVERS_CARS:
+                overrides = dict(
+                    LEVERS[option], car=car, seed=seed, total_steps=budget
+                )
+                out.append(Run("levers", f"{option}_{car}_s{seed}", overrides))
+    return out
+
+
 # What a run that is not complete also exports, so that another machine (a later
 # session) resumes it: the checkpoint and the files a resume reads besides KEEP.
 RESUME = ("run.json", "checkpoint.msgpack", "best_policy.checkpoint.msgpack")
@@ -192,7 +220,12 @@ def train_run(run: Run, deadline: float) -> bool:
             export(run, complete=True)
             return True
     trainer = train.Trainer(config)
-    chunk = {"start_utc": _utc(), "env_steps_from": steps_done(run_dir), **machine()}
+    chunk = {
+        "start_utc": _utc(),
+        "env_steps_from": steps_done(run_dir),
+        "commit": git_commit(),
+        **machine(),
+    }
     chunk["load_start"] = chunk.pop("load")
     if time.time() >= deadline:
         return False
@@ -216,6 +249,21 @@ def train_run(run: Run, deadline: float) -> bool:
 
 def _utc() -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+
+
+def git_commit() -> str:
+    """The checked-out commit a chunk trains on ('+dirty' with uncommitted changes to
+    the package)."""
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(
+            ["git", *a], cwd=REPO, capture_output=True, text=True, check=False
+        ).stdout.strip()
+
+    head = git("rev-parse", "--short=12", "HEAD") or "unknown"
+    dirty = git("status", "--porcelain", "--", "a4wd_jax", "experiments/study.py")
+    return head + ("+dirty" if dirty else "")
 
 
 def machine() -> dict:
@@ -1037,7 +1085,15 @@ def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("stage", choices=["select", "campaign", "summarize"])
+    p.add_argument("stage", choices=["select", "campaign", "levers", "summarize"])
+    p.add_argument(
+        "--worker",
+        default="0/1",
+        help="I/N: train only every N-th run from the I-th (one process per core)",
+    )
+    p.add_argument(
+        "--options", default="", help="levers: options, comma-separated (default all)"
+    )
     p.add_argument("--budget", type=int, help="env steps per run")
     p.add_argument("--dist", help="campaign's policy_dist (default: the cpu preset's)")
     p.add_argument(
@@ -1071,6 +1127,12 @@ def main(argv=None) -> int:
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)
+    elif args.stage == "levers":
+        options = [o for o in args.options.split(",") if o] or None
+        unknown = [o for o in options or () if o not in LEVERS]
+        if unknown:
+            p.error(f"--options: unknown {unknown}: expected some of {list(LEVERS)}")
+        runs = levers_runs(args.budget or LEVERS_BUDGET, options)
     else:
         cars = [c for c in args.cars.split(",") if c]
         from a4wd_jax.cars import KINDS
@@ -1085,6 +1147,13 @@ def main(argv=None) -> int:
         norm = base.normalize_obs if args.norm is None else args.norm
         runs = campaign_runs(args.budget or 100_000_000, dist, norm, cars)
     runs = [r for r in runs if r.name.startswith(args.only)]
+    try:
+        worker, workers = (int(x) for x in args.worker.split("/"))
+        if not 0 <= worker < workers:
+            raise ValueError
+    except ValueError:
+        p.error(f"--worker expects I/N with 0 <= I < N, got {args.worker!r}")
+    runs = runs[worker::workers]
     if args.list:
         for r in runs:
             done = max(steps_done(RUNS / r.stage / r.name), exported_steps(r))
