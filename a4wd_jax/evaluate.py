@@ -11,10 +11,17 @@ and writes to ``--out`` (default ``RUN_DIR/evaluation``):
 * ``summary.json``: per lap: finished, lap time [s], distance [m], termination reason,
   steps, top speed [m/s], peak combined g; plus the run, checkpoint and env steps.
 
-Evaluation drives one env on one device, whatever the device count of training.
-Lap ``i`` resets the env with key ``PRNGKey(i)``: with the standing start the laps are
-identical (the policy and the physics are deterministic); with ``start="random"`` each
-lap starts elsewhere.
+Evaluation drives on one device, whatever the device count of training. Lap 0 is
+the unperturbed lap of the trainer's own evaluation
+(:meth:`a4wd_jax.train.Trainer.evaluate_policy`, the same compiled program), and the
+summary's ``evaluation`` holds that evaluation's figures over the config's
+``eval_laps`` deterministic laps from starts offset by up to ``eval_offset`` (1 mm)
+and its ``eval_sampled_laps`` sampled laps: ``lap_time_median`` (what a run's "best"
+ranks), ``finish_rate``, ``lap_spread``, ``lap_time_sampled``, ``sampled_gap``, and
+every lap. A single deterministic lap is chaotic in the simulator's last bits; the
+median is not. Lap ``i > 0`` resets the env with key ``PRNGKey(i)``: with the
+standing start it repeats lap 0 in the single-env program (equal up to float
+rounding); with ``start="random"`` each lap starts elsewhere.
 
 ``--checkpoint`` picks the policy (SPEC §6):
 
@@ -47,6 +54,7 @@ import numpy as np
 
 from a4wd_jax import analysis, xla_cache
 from a4wd_jax.config import TrainConfig
+from a4wd_jax.train import split_evaluation
 
 
 def load_config(run_dir: Path) -> TrainConfig:
@@ -137,8 +145,21 @@ def evaluate(
     if not isinstance(meta, dict):
         meta = {}
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for i in range(laps):
+    # Lap 0 and the figures over the offset and sampled laps: the program of the
+    # trainer's evaluations, so a re-driven policy reads what training read.
+    robust = trainer.evaluate_policy(
+        params, obs_stats, env_steps=max(int(meta.get("env_steps", 0)), 0)
+    )
+    first, evaluation = split_evaluation(robust["summary"])
+    rows = [
+        _write_lap(
+            out,
+            0,
+            {"telemetry": robust["telemetry"], "summary": first},
+            trainer.config.car,
+        )
+    ]
+    for i in range(1, laps):
         lap = trainer.evaluate(params, obs_stats, seed=i)
         rows.append(_write_lap(out, i, lap, trainer.config.car))
     summary = {
@@ -149,6 +170,7 @@ def evaluate(
         "env_steps": int(meta.get("env_steps", -1)),
         "iteration": int(meta.get("iteration", -1)),
         "laps": rows,
+        "evaluation": evaluation,
     }
     _write_summary(out, summary)
     return summary

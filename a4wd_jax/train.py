@@ -409,6 +409,18 @@ def evaluation_summary(laps, n_det, offsets, std, saturated, names) -> dict:
     return summary
 
 
+def split_evaluation(summary: dict) -> tuple[dict, dict]:
+    """An :func:`evaluation_summary` as (the unperturbed lap's own fields, the
+    figures over every lap: ``laps``, medians, rates, spreads, ``eval_*``)."""
+    own = {"laps", "sampled_laps", "lap_spread", "finish_rate", "sampled_gap"}
+    over = {k for k in summary if k in own or k.startswith(("lap_time_", "eval_"))}
+    over |= {"sampled_finish_rate"} & summary.keys()
+    return (
+        {k: v for k, v in summary.items() if k not in over},
+        {k: v for k, v in summary.items() if k in over},
+    )
+
+
 EVALUATION_KEYS = (
     "lap_time_exploited",
     "eval_distance",
@@ -622,8 +634,8 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
     out.update({k: s[k] for k in out if k in s})
     out["lap_time_exploited"] = s["lap_time"]
     out["eval_distance"] = s["distance"]
-    out["lap_time_median"] = s["lap_time_median"]
-    return out
+    # No median lap reads NaN, as a checkpoint's record restores it (JSON has no inf).
+    return {k: v if math.isfinite(v) else math.nan for k, v in out.items()}
 
 
 def restore(trainer: Trainer, run: rundir.RunDir, command=None):

@@ -119,6 +119,11 @@ LEVERS = {
     "stdcap": dict(std_cap_start=1.0, std_cap_end=0.1),
     "baseline": {},
     "wide": dict(trunk=(256, 256), value_layers=(256,)),
+    # Amendment of 2026-12-21 18:10 UTC, after 22 M steps of gsde's first two runs
+    # and before any other option ran (RESULTS.md §4): the trunk is shared with the
+    # critic, whose returns inflate its features (|z| 0.68 -> 37 by 22 M), so gSDE's
+    # spread |z| sigma reached 20 within 2 M steps. Runs after the registered four.
+    "gsdelow": dict(use_sde=True, log_std_init=-3.0),
 }
 
 
@@ -128,9 +133,7 @@ def levers_runs(budget: int, options=None) -> list[Run]:
     for option in options or LEVERS:
         for seed in LEVERS_SEEDS:
             for car in LEVERS_CARS:
-                overrides = dict(
-                    LEVERS[option], car=car, seed=seed, total_steps=budget
-                )
+                overrides = dict(LEVERS[option], car=car, seed=seed, total_steps=budget)
                 out.append(Run("levers", f"{option}_{car}_s{seed}", overrides))
     return out
 
@@ -1060,6 +1063,108 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------
+# The levers stage's summary (RESULTS.md §4)
+
+# [s] each car's QSS standing-start lap on brondehach (RESULTS.md §2, made by
+# experiments/references_table.py): the denominator of the levers' criterion.
+QSS_STANDING = {"active": 73.75, "passive": 75.01, "fixed_split": 74.38}
+TORQUES = ("FL", "FR", "RL", "RR")
+
+
+def lever_summary(run_dir: Path) -> dict:
+    """One levers run: its best median deterministic lap and what RESULTS.md §4
+    reports beside it."""
+    evals, rows = _evals(run_dir), _metrics(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    medians = [e for e in evals if _num(e.get("lap_time_median")) < math.inf]
+    best = min(medians, key=lambda e: e["lap_time_median"]) if medians else None
+    last = rows[-1] if rows else {}
+    car = config["car"]
+    torques = [_num(last.get(f"policy_std_{w}")) for w in TORQUES]
+    first = medians[0] if medians else None
+    summary = run_summary(run_dir) if rows else {}
+    minutes = math.nan
+    if first and rows:
+        row = next((r for r in rows if int(r["env_steps"]) >= first["env_steps"]), None)
+        clock = summary.get("wall_minutes", math.nan)
+        total = int(rows[-1]["env_steps"]) or 1
+        minutes = clock * int(row["env_steps"]) / total if row else math.nan
+    lap = best["lap_time_median"] if best else math.inf
+    return {
+        "name": run_dir.name,
+        "option": run_dir.name.split("_")[0],
+        "car": car,
+        "seed": config["seed"],
+        "env_steps": int(last.get("env_steps", 0)),
+        "budget": config["total_steps"],
+        "best_median": lap,
+        "ratio": lap / QSS_STANDING[car],
+        "best_at": best["env_steps"] if best else None,
+        "finish_rate": best["finish_rate"] if best else math.nan,
+        "spread": _num(best.get("lap_spread")) if best else math.nan,
+        "sampled_gap": _num(best.get("sampled_gap")) if best else math.nan,
+        "max_distance": max((e["distance"] for e in evals), default=math.nan),
+        "torque_std": statistics.mean(torques) if car == "active" else math.nan,
+        "steer_std": _num(last.get("policy_std_steer")),
+        "first_median_steps": first["env_steps"] if first else None,
+        "first_median_minutes": minutes,
+    }
+
+
+def lever_score(runs: list[dict]) -> tuple:
+    """RESULTS.md §4's criterion (smaller is better): the median ratio of best median
+    lap to QSS lap, then more runs with a median lap, then the furthest distance."""
+    ratios = [r["ratio"] for r in runs]
+    dist = [d if math.isfinite(d := r["max_distance"]) else -math.inf for r in runs]
+    return (
+        statistics.median(ratios),
+        -sum(math.isfinite(x) for x in ratios),
+        -statistics.median(dist),
+    )
+
+
+def summarize_levers() -> str:
+    base = RESULTS / "levers"
+    runs = [lever_summary(p) for p in sorted(base.glob("*")) if p.is_dir()]
+    lines = [
+        "| option | car | seed | env steps | best median lap [s] | / QSS | at step | "
+        "finish rate | spread [s] | sampled gap | max distance [m] | torque std | "
+        "steer std | first median lap at |",
+        "|" + " --- |" * 14,
+    ]
+    options: dict[str, list[dict]] = {}
+    for r in runs:
+        options.setdefault(r["option"], []).append(r)
+        lines.append(
+            f"| {r['option']} | {r['car']} | {r['seed']} | "
+            f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
+            f"{_fmt(r['best_median'])} | {_fmt(r['ratio'], '.3f')} | "
+            f"{_millions(r['best_at'])} | {_fmt(r['finish_rate'], '.1f')} | "
+            f"{_fmt(r['spread'])} | {_fmt(r['sampled_gap'], '+.3f')} | "
+            f"{_fmt(r['max_distance'], '.0f')} | {_fmt(r['torque_std'], '.3f')} | "
+            f"{_fmt(r['steer_std'], '.3f')} | "
+            f"{_at(r['first_median_steps'], r['first_median_minutes'])} |"
+        )
+    lines += [
+        "",
+        "| option | runs | complete | median best lap / QSS | runs with a median lap | "
+        "median max distance [m] | rank |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    want = len(LEVERS_SEEDS) * len(LEVERS_CARS)
+    ranked = sorted(options.items(), key=lambda kv: lever_score(kv[1]))
+    for rank, (opt, rs) in enumerate(ranked, start=1):
+        sc = lever_score(rs)
+        complete = sum(r["env_steps"] >= r["budget"] for r in rs)
+        lines.append(
+            f"| {opt} | {len(rs)} | {complete} | {_fmt(sc[0], '.3f')} | {-sc[1]} | "
+            f"{_fmt(-sc[2], '.0f')} | {rank if complete == want else 'partial'} |"
+        )
+    return "\n".join(lines)
+
+
+LEVERS_BEGIN, LEVERS_END = "<!-- levers:begin -->", "<!-- levers:end -->"
 BEGIN, END = "<!-- select:begin -->", "<!-- select:end -->"
 
 
@@ -1121,9 +1226,12 @@ def main(argv=None) -> int:
         print(table)
         campaign = summarize_campaign(FIGURE if args.write else None)
         print(campaign)
+        levers = summarize_levers()
+        print(levers)
         if args.write:
             write_results(table)
             write_results(campaign, CAMPAIGN_BEGIN, CAMPAIGN_END)
+            write_results(levers, LEVERS_BEGIN, LEVERS_END)
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)
