@@ -87,24 +87,44 @@ def test_mismatches_are_one_line_errors_naming_the_key(tmp_path):
         ckpt.load_policy(tmp_path / "none.msgpack", params, norm.init(3), BETA)
 
 
-def test_best_lap_policy_follows_the_fastest_finished_lap(tmp_path, monkeypatch):
-    config = cfg.preset("tiny")
+def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
+    """The best policy is the evaluation's with the fastest median of its offset
+    laps (an unfinished lap infinitely slow), not the fastest single lap."""
+    config = cfg.preset("tiny", eval_laps=3, eval_sampled_laps=0)
     trainer = train.Trainer(config)
     (tmp_path / "evals").mkdir()
     model_params = trainer.model.init(
         jax.random.PRNGKey(0), jnp.zeros((1, trainer.env.observation_size))
     )
-    laps = iter([(True, 95.0), (False, math.nan), (True, 97.0), (True, 93.5)])
+    # Per evaluation, the laps from offsets 0, -1 mm, +1 mm: medians 95.0, inf
+    # (one lap of three), 97.0 (the unperturbed lap is the fastest single lap
+    # yet) and 93.5.
+    evaluations = iter(
+        [(95.0, 95.2, 94.8), (None, None, 90.0), (92.0, 97.0, 98.0), (93.5, 93.6, 93.4)]
+    )
 
-    def fake_evaluate(params, obs_stats, seed=0):
-        finished, lap = next(laps)
-        telemetry = {"time": np.zeros(2)}
-        return {
-            "telemetry": telemetry,
-            "summary": {"finished": finished, "lap_time": lap, "distance": 3900.0},
-        }
+    def fake_evaluate_policy(params, obs_stats, env_steps=0, seed=0):
+        laps = [
+            {
+                "finished": t is not None,
+                "lap_time": math.nan if t is None else t,
+                "distance": 3900.0 if t else 1000.0,
+                "steps": 10,
+                "reason": "term_finish" if t else "term_off_track",
+            }
+            for t in next(evaluations)
+        ]
+        summary = train.evaluation_summary(
+            laps,
+            3,
+            trainer.eval_offsets(),
+            np.zeros((2, 5)),
+            np.zeros((0, 5)),
+            trainer.env.action_names,
+        )
+        return {"telemetry": {"time": np.zeros(2)}, "summary": summary}
 
-    monkeypatch.setattr(trainer, "evaluate", fake_evaluate)
+    monkeypatch.setattr(trainer, "evaluate_policy", fake_evaluate_policy)
     best = {"lap_time": math.inf}
     seen = []
     for i in range(4):
@@ -117,12 +137,14 @@ def test_best_lap_policy_follows_the_fastest_finished_lap(tmp_path, monkeypatch)
         )
         row = train.evaluation_step(trainer, ts, tmp_path, best)
         seen.append(train.best_lap(tmp_path))
-        assert set(row) == set(train.no_evaluation())
+        assert set(row) == set(train.no_evaluation(trainer.env.action_names))
     assert seen == [95.0, 95.0, 95.0, 93.5]
     meta = ckpt.policy_meta(tmp_path / train.BEST_POLICY)
-    assert meta["env_steps"] == 4000 and meta["lap_time"] == 93.5
+    assert meta["env_steps"] == 4000 and meta["lap_time_median"] == 93.5
     lines = (tmp_path / "evals" / "summary.jsonl").read_text().splitlines()
     assert len(lines) == 4 and json.loads(lines[1])["lap_time"] is None
+    assert json.loads(lines[1])["lap_time_median"] is None  # JSON has no inf
+    assert json.loads(lines[2])["lap_time"] == 92.0
     # evaluate's default reads that policy (the 4th parameters: 4 x the initial).
     path, label = evaluate.resolve_checkpoint(tmp_path, "best")
     assert (path.name, label) == (train.BEST_POLICY, "best")

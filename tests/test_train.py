@@ -62,8 +62,12 @@ def test_tiny_run_learns_to_drive(oval, tmp_path):
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"policy_dist": "tanh_gaussian", "normalize_obs": True}],
-    ids=["sb3", "tanh_obs_norm"],
+    [
+        {},
+        {"policy_dist": "tanh_gaussian", "normalize_obs": True},
+        {"use_sde": True, "sde_sample_freq": 4},
+    ],
+    ids=["sb3", "tanh_obs_norm", "gsde"],
 )
 def test_resume_continues_bit_for_bit(oval, tmp_path, options):
     config = tiny(
