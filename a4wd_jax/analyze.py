@@ -478,11 +478,13 @@ def fig_learning(sources, path: Path) -> Path:
     return _save(fig, path)
 
 
-def fig_seed_curves(bands: dict, path: Path) -> Path:
+def fig_seed_curves(bands: dict, path: Path, references: dict | None = None) -> Path:
     """Deterministic lap time and distance against env steps, per car the median
     over seeds (line) and their range (band); ``bands``: car -> ``{"lap_time":
     seed_band, "distance": seed_band}`` (:func:`a4wd_jax.analysis.seed_band`), with
-    optionally ``"lap_points"``: each seed's ``(steps, lap times)``, drawn as dots."""
+    optionally ``"lap_points"``: each seed's ``(steps, lap times)``, drawn as dots.
+    ``references``: car -> {label: lap time [s]} (e.g. its QSS and classical
+    controller laps), drawn as horizontal lines in the car's colour."""
     fig, (ax_t, ax_d) = plt.subplots(2, 1, figsize=(10, 7.5), sharex=True)
     for i, (car, b) in enumerate(bands.items()):
         color = RUN_COLORS[i % len(RUN_COLORS)]
@@ -498,6 +500,11 @@ def fig_seed_curves(bands: dict, path: Path) -> Path:
             laps = np.asarray(laps, float)
             ok = np.isfinite(laps)
             ax_t.plot(np.asarray(steps)[ok], laps[ok], ".", color=color, ms=4)
+        styles = ("--", ":", "-.")
+        for j, (label, lap) in enumerate((references or {}).get(car, {}).items()):
+            ax_t.axhline(
+                lap, color=color, lw=1.0, ls=styles[j % 3], label=f"{car} {label}"
+            )
     ax_t.set_ylabel("deterministic lap time [s]")
     ax_t.set_title(
         "median over seeds (line; a lap not finished counts as infinitely slow), "

@@ -466,6 +466,26 @@ def summarize_select() -> str:
 # The campaign's summary: runs, per-car medians, the findings and the targets
 
 CAMPAIGN_SEEDS = (0, 1, 2)
+# [s] each car's QSS standing-start lap on brondehach (RESULTS.md §2, made by
+# experiments/references_table.py): the levers' criterion's denominator.
+QSS_STANDING = {"active": 73.75, "passive": 75.01, "fixed_split": 74.38}
+
+
+def reference_laps(cars) -> dict:
+    """car -> {"QSS": its QSS standing lap, "classical": its classical controller's
+    committed lap (experiments/results/classical/<car>, where finished)} [s]."""
+    out = {}
+    for car in cars:
+        refs = {"QSS": QSS_STANDING[car]} if car in QSS_STANDING else {}
+        path = RESULTS / "classical" / car / "summary.json"
+        if path.exists():
+            lap = json.loads(path.read_text())["laps"][0]
+            if lap["finished"]:
+                refs["classical"] = lap["lap_time"]
+        out[car] = refs
+    return out
+
+
 FIGURE = REPO / "docs" / "results" / "campaign_learning_curves.png"
 LAP_FIGURES = REPO / "docs" / "results" / "campaign"  # `analyze` of the median laps
 
@@ -586,18 +606,24 @@ def _median_range(values, spec=".2f") -> str:
 def campaign_runs_table(runs: list[dict]) -> list[str]:
     lines = [
         "| car | seed | skid | env steps | wall [min] | best det. lap [s] | at step | "
-        "best policy's lap now [s] | final det. lap [s] | max det. distance [m] | "
+        "best policy's lap now [s] | its median of 5 offset laps now [s] (finished) | "
+        "final det. lap [s] | max det. distance [m] | "
         "first sampled lap at | first det. lap at | machine |",
-        "|" + " --- |" * 13,
+        "|" + " --- |" * 14,
     ]
     for r in runs:
         now = r["best_now"]
+        robust = r.get("best_robust") or {}
+        median = _num(robust.get("lap_time_median"))
+        count = len(robust.get("laps", ()))
+        done = round(_num(robust.get("finish_rate")) * count) if count else None
         lines.append(
             f"| {r['car']} | {r['seed']} | {r['skid_factor']:g} | "
             f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
             f"{_fmt(r['wall_minutes'], '.0f')} | {_fmt(r['best_lap'])} | "
             f"{_millions(r['best_lap_steps'])} | "
             f"{_fmt(now['lap_time']) if now and now['finished'] else '-'} | "
+            f"{_fmt(median)} ({'-' if done is None else f'{done}/{count}'}) | "
             f"{_fmt(r['final_lap'])} | {_fmt(r['max_distance'], '.0f')} | "
             f"{_at(r['first_sampled_steps'], r['first_sampled_minutes'])} | "
             f"{_at(r['first_det_steps'], r['first_det_minutes'])} | {r['machine']} |"
@@ -901,8 +927,17 @@ def targets_lines(ev: Evidence) -> list[str]:
     four = ev.median("active", "wheels", "four_wheel_braking")
     da, dp = (ev.median(c, "wheels", "decel_p95") for c in ("active", "passive"))
     corr = ev.median("active", "wheels", "yaw_moment", "corr_total")
+
+    def robust(r):
+        e = r.get("best_robust") or {}
+        if not e.get("laps"):
+            return ""
+        done = round(_num(e.get("finish_rate")) * len(e["laps"]))
+        return f", {done} of {len(e['laps'])} offset laps"
+
     lapped = [
         f"{r['car']} s{r['seed']}: {'yes' if _finished(r['best_now']) else 'no'}"
+        f"{robust(r)}"
         for rs in ev.by_car.values()
         for r in rs
     ]
@@ -914,7 +949,8 @@ def targets_lines(ev: Evidence) -> list[str]:
         f"- Direct yaw moment of the active car's wheel forces against a_y over the "
         f"corner phases: correlation {_fmt(corr, '+.3f')} (target >= +0.5: the moment "
         "turns the car into the corner; per phase in the table above).",
-        "- Every seed's best policy laps now (re-evaluated from the committed file): "
+        "- Every seed's best policy laps now (re-evaluated from the committed file; "
+        "and how many of its 5 laps from starts offset by up to 1 mm finish): "
         + ("; ".join(lapped) or "no run yet")
         + ".",
     ]
@@ -1024,7 +1060,12 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
     for d in dirs:
         r = run_summary(d)
         best = policy_lap(d, "best")
-        r.update(dir=d, machine=chunk_machines(d), best_now=best and best["laps"][0])
+        r.update(
+            dir=d,
+            machine=chunk_machines(d),
+            best_now=best and best["laps"][0],
+            best_robust=best and best.get("evaluation"),
+        )
         runs.append(r)
     runs.sort(key=lambda r: (KINDS.index(r["car"]), r["skid_factor"], r["seed"]))
     cpu = preset("cpu")
@@ -1056,7 +1097,7 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         from a4wd_jax.analyze import fig_seed_curves
 
         bands = seed_bands({c: [r["dir"] for r in rs] for c, rs in ev.by_car.items()})
-        fig_seed_curves(bands, figure)
+        fig_seed_curves(bands, figure, reference_laps(list(ev.by_car)))
         rel = os.path.relpath(figure, REPO / "experiments")
         lines += ["", f"![learning curves: median and range over seeds]({rel})"]
         lines += ["", *lap_figures(ev)]
@@ -1066,9 +1107,6 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
 # ------------------------------------------------------------------------------------
 # The levers stage's summary (RESULTS.md §4)
 
-# [s] each car's QSS standing-start lap on brondehach (RESULTS.md §2, made by
-# experiments/references_table.py): the denominator of the levers' criterion.
-QSS_STANDING = {"active": 73.75, "passive": 75.01, "fixed_split": 74.38}
 TORQUES = ("FL", "FR", "RL", "RR")
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
+
 STUDY = Path(__file__).resolve().parents[1] / "experiments" / "study.py"
 
 
@@ -322,3 +324,84 @@ def test_median_seed_lap_is_picked_per_car(study, tmp_path):
     assert (
         picks["active"][1] == tmp_path / "active0" / "evaluation" / "best" / "lap_0.npz"
     )
+
+
+def test_committed_evaluations_belong_to_the_code_that_would_redrive_them(study):
+    """Every committed re-evaluation of a run's policy (``evaluation/<which>/``) was
+    made by the policy, config and evaluation code it is stored with: a change to
+    the simulator or the evaluation cannot land without ``python
+    experiments/study.py summarize --write`` re-driving the committed policies.
+    Hashes only (no lap is driven)."""
+    summaries = sorted(study.RESULTS.glob("*/*/evaluation/*/summary.json"))
+    assert summaries, "no committed evaluation found"
+    stale = []
+    for path in summaries:
+        export_dir, which = path.parents[2], path.parent.name
+        name = BEST_POLICY if which == "best" else LATEST_POLICY
+        key = study.eval_key(export_dir, export_dir / name)
+        if json.loads(path.read_text()).get("eval_key") != key:
+            stale.append(str(path.relative_to(study.REPO)))
+    assert not stale, (
+        "committed evaluations made by other code (run `python experiments/study.py "
+        f"summarize --write`): {stale}"
+    )
+
+
+def test_qss_laps_of_the_levers_criterion_are_results_section_2s(study):
+    """The criterion's denominators are the QSS standing laps that
+    experiments/references_table.py wrote into RESULTS.md §2 (one table per car)."""
+    text = (study.REPO / "experiments" / "RESULTS.md").read_text()
+    section = text.split("## 2. References", 1)[1].split("\n## 3.", 1)[0]
+    found = {}
+    for block in section.split("### ")[1:]:
+        name = {"active": "active", "passive": "passive", "fixed-split": "fixed_split"}
+        car = name[block.split()[0]]
+        line = next(x for x in block.splitlines() if "QSS standing-start lap" in x)
+        found[car] = float(line.split("|")[2].strip().split()[0])
+    assert found == study.QSS_STANDING
+    refs = study.reference_laps(["active"])["active"]
+    assert refs["QSS"] == 73.75 and 70.0 < refs["classical"] < 90.0
+
+
+def test_levers_criterion_by_hand(study):
+    """RESULTS.md §4: the median over runs of best median lap / QSS lap (no lap:
+    infinitely slow), then more runs with a lap, then the furthest distance."""
+
+    def run(ratio, dist=3900.0):
+        return {"ratio": ratio, "max_distance": dist}
+
+    inf = math.inf
+    a = [run(1.10), run(1.12), run(inf, 2000.0), run(1.08)]  # median 1.11
+    b = [run(1.05), run(inf, 600.0), run(inf, 700.0), run(1.20)]  # median (1.2+inf)/2
+    c = [run(1.10), run(1.12), run(1.11), run(1.13)]  # median 1.115
+    assert study.lever_score(a)[0] == pytest.approx(1.11)
+    assert math.isinf(study.lever_score(b)[0])
+    assert sorted([b, c, a], key=study.lever_score) == [a, c, b]
+    # Equal medians: more runs with a lap first, then the furthest distance.
+    d = [run(1.10), run(1.10), run(inf, 3000.0), run(1.10)]
+    e = [run(1.10), run(1.10), run(1.10), run(1.10)]
+    assert sorted([d, e], key=study.lever_score) == [e, d]
+    # No laps at all: the furthest median distance first (1200 m against 2000 m).
+    g = [run(inf, 1000.0), run(inf, 1200.0), run(inf, 1500.0)]
+    h = [run(inf, 2000.0), run(inf, 2500.0), run(inf, 600.0)]
+    assert sorted([g, h], key=study.lever_score) == [h, g]
+
+
+def test_levers_runs_cover_every_car_and_seed_per_option(study):
+    runs = study.levers_runs(1000)
+    assert len(runs) == len(study.LEVERS) * 6
+    names = [r.name for r in runs]
+    assert names[:6] == [
+        "gsde_active_s0",
+        "gsde_passive_s0",
+        "gsde_fixed_split_s0",
+        "gsde_active_s1",
+        "gsde_passive_s1",
+        "gsde_fixed_split_s1",
+    ]
+    for r in runs:
+        option = r.name.split("_")[0]
+        assert {k: r.overrides[k] for k in study.LEVERS[option]} == study.LEVERS[option]
+        assert r.overrides["total_steps"] == 1000
+    # Two workers share the runs without overlap.
+    assert set(names[0::2]).isdisjoint(names[1::2])
