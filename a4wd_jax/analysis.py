@@ -585,6 +585,45 @@ def _pair_mean(values: np.ndarray, a: np.ndarray, b: np.ndarray, sel: np.ndarray
     return _mean(pair[sel])
 
 
+def torque_vectoring(telemetry: dict, labels: dict, turns, wheel_y=WHEEL_Y) -> dict:
+    """Per corner phase, how the wheels' torques and forces turn the car.
+
+    ``moment_into`` [N m]: the mean direct yaw moment (:func:`yaw_moment`) signed by
+    the turn's direction (+ for a left-hander, - for a right-hander), so it is
+    positive where the moment turns the car into the corner in either direction
+    (``moment_into_front`` / ``_rear`` per axle); ``corr``: its correlation with
+    ``a_y`` (unsigned, as :func:`wheel_usage`); ``net_inside`` / ``net_outside``
+    [N m per wheel]: mean net torque (drive - brake) of the inside / outside wheels
+    and ``outside_minus_inside``, their difference (> 0: the outside wheels push
+    harder or brake less, a moment into the turn); ``n``: samples.
+
+    Returns:
+      ``{phase: {...}}`` over :data:`PHASES`.
+    """
+    phase = np.asarray(labels["phase"])
+    side = side_wheels(labels, turns)
+    sign = 1.0 - 2.0 * side["inside_front"]  # +1 left-hander, -1 right-hander
+    mz = yaw_moment(telemetry, wheel_y)
+    ay = np.asarray(telemetry["ay"], np.float64)
+    net = net_torque(telemetry)
+    out = {}
+    for k, p in enumerate(PHASES):
+        sel = phase == k
+        inside = _pair_mean(net, side["inside_front"], side["inside_rear"], sel)
+        outside = _pair_mean(net, side["outside_front"], side["outside_rear"], sel)
+        out[p] = {
+            "n": int(sel.sum()),
+            "moment_into": _mean((sign * mz["total"])[sel]),
+            "moment_into_front": _mean((sign * mz["front"])[sel]),
+            "moment_into_rear": _mean((sign * mz["rear"])[sel]),
+            "corr": _corr(mz["total"][sel], ay[sel]),
+            "net_inside": inside,
+            "net_outside": outside,
+            "outside_minus_inside": outside - inside,
+        }
+    return out
+
+
 def finding_metrics(telemetry: dict, turns, length: float, labels=None) -> dict:
     """The numbers behind the study's findings (2)-(4), from one lap.
 

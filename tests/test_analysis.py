@@ -319,3 +319,60 @@ def test_an_exit_overlapping_the_next_turn_keeps_its_own_sides():
     side = an.side_wheels(lab, (TURN, left))
     assert np.all(side["inside_front"][exit_] == 1)  # FR: a right-hander's inside
     assert np.all(side["outside_rear"][exit_] == 2)  # RL
+
+
+def test_torque_vectoring_by_hand_and_mirrored():
+    """Four mid-corner samples of a left-hander and two exit samples of a
+    right-hander (labels given): moments signed into the turn, inside/outside net
+    torques per wheel, by hand."""
+    left = an.Turn("L", "test", 0.0, 50.0, 100.0, "left", "medium")
+    right = an.Turn("R", "test", 200.0, 250.0, 300.0, "right", "medium")
+    labels = {
+        "phase": np.array([2, 2, 2, 2, 3, 3, -1]),
+        "phase_turn": np.array([0, 0, 0, 0, 1, 1, -1]),
+    }
+    fx = np.zeros((7, 4))
+    fx[0] = (100.0, 300.0, 0.0, 0.0)  # M_z = 0.84 * (300 - 100) = 168: into a left
+    fx[1] = (0.0, 0.0, 600.0, 100.0)  # M_z = -0.80 * 500 = -400: out of it
+    fx[4] = (0.0, 0.0, 100.0, 600.0)  # +400 in a right-hander: out of it
+    fx[5] = (500.0, 0.0, 0.0, 0.0)  # -420 in a right-hander: into it
+    drive = np.zeros((7, 4))
+    brake = np.zeros((7, 4))
+    drive[:4] = (100.0, 300.0, 100.0, 300.0)  # left-hander: outside (FR, RR) 300
+    brake[4:6, 1] = 50.0  # right-hander: the inside front (FR) brakes 50
+    drive[4:6, 0] = 200.0  # its outside front drives 200
+    ay = np.array([5.0, 6.0, 7.0, 8.0, -5.0, -6.0, 0.0])
+    tel = {"fx": fx, "drive_torque": drive, "brake_torque": brake, "ay": ay}
+    tv = an.torque_vectoring(tel, labels, (left, right))
+    mid, ex = tv["mid_corner"], tv["exit"]
+    assert mid["n"] == 4 and ex["n"] == 2
+    assert mid["moment_into"] == pytest.approx((168.0 - 400.0) / 4)
+    assert mid["moment_into_front"] == pytest.approx(168.0 / 4)
+    assert mid["moment_into_rear"] == pytest.approx(-400.0 / 4)
+    assert mid["net_outside"] == pytest.approx(300.0)
+    assert mid["net_inside"] == pytest.approx(100.0)
+    assert mid["outside_minus_inside"] == pytest.approx(200.0)
+    assert ex["moment_into"] == pytest.approx((-400.0 + 420.0) / 2)
+    # Outside (FL, RL): (200 + 0) / 2; inside (FR, RR): (-50 + 0) / 2.
+    assert ex["net_outside"] == pytest.approx(100.0)
+    assert ex["net_inside"] == pytest.approx(-25.0)
+    assert tv["braking"]["n"] == 0 and np.isnan(tv["braking"]["moment_into"])
+    m = np.array([168.0, -400.0, 0.0, 0.0])
+    assert mid["corr"] == pytest.approx(np.corrcoef(m, ay[:4])[0, 1])
+
+    # The mirror image (turns and wheels swapped left for right) reads the same.
+    swap = [1, 0, 3, 2]
+    mirror = {
+        "fx": fx[:, swap],
+        "drive_torque": drive[:, swap],
+        "brake_torque": brake[:, swap],
+        "ay": -ay,
+    }
+    flipped = (
+        an.Turn("L", "test", 0.0, 50.0, 100.0, "right", "medium"),
+        an.Turn("R", "test", 200.0, 250.0, 300.0, "left", "medium"),
+    )
+    tm = an.torque_vectoring(mirror, labels, flipped)
+    for p in ("mid_corner", "exit"):
+        for k, v in tv[p].items():
+            assert tm[p][k] == pytest.approx(v, nan_ok=True), (p, k)
