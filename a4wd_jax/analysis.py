@@ -714,6 +714,7 @@ def analyse(telemetry: dict, turns, length: float, bins: int = 36) -> dict:
         "turns": turn_stats(telemetry, turns, labels),
         "groups": group_stats(telemetry, turns, labels),
         "wheels": wheel_usage(telemetry, labels),
+        "torque_vectoring": torque_vectoring(telemetry, labels, turns),
         "findings": finding_metrics(telemetry, turns, length, labels),
     }
 

@@ -922,6 +922,90 @@ def _finished(lap: dict | None) -> bool:
     return bool(lap and lap["finished"])
 
 
+def classical_analysis(car: str) -> dict | None:
+    """`a4wd_jax.analysis.analyse` of the committed classical controller's lap."""
+    from a4wd_jax import analysis as an
+    from a4wd_jax import track as trk
+
+    folder = RESULTS / "classical" / car
+    if not (folder / "summary.json").exists():
+        return None
+    summary = json.loads((folder / "summary.json").read_text())
+    if not summary["laps"][0]["finished"]:
+        return None
+    tel, _ = an.load_telemetry(folder / "lap_0.npz")
+    track = trk.to_numpy(trk.load(summary["track"]))
+    length = float(track["length"])
+    return an.analyse(
+        tel, an.turns_for(summary["track"], track["curvature"], length), length
+    )
+
+
+TV_ROWS = (
+    ("moment into the turn [N m]", "moment_into", ".0f"),
+    ("outside - inside net torque [N m per wheel]", "outside_minus_inside", ".0f"),
+    ("corr(moment, a_y)", "corr", "+.2f"),
+)
+
+
+def torque_vectoring_lines(ev: Evidence) -> list[str]:
+    """Per corner phase the PPO cars' torque vectoring (median over the analysed
+    best laps) beside the classical controller's, and what counts as learned."""
+    from a4wd_jax.analysis import PHASES
+
+    columns = []
+    for car in ev.by_car:
+        columns.append((f"PPO {car}", ev.laps.get(car, [])))
+        ref = classical_analysis(car)
+        columns.append((f"classical {car}", [ref] if ref else []))
+    lines = [
+        "| phase | figure | " + " | ".join(c for c, _ in columns) + " |",
+        "|" + " --- |" * (2 + len(columns)),
+    ]
+    for phase in PHASES:
+        for label, key, spec in TV_ROWS:
+            cells = [
+                _fmt(_car_median(laps, ("torque_vectoring", phase, key)), spec)
+                for _, laps in columns
+            ]
+            lines.append(f"| {phase} | {label} | " + " | ".join(cells) + " |")
+
+    def value(car, phase, key, laps=None):
+        return _car_median(
+            laps if laps is not None else ev.laps.get(car, []),
+            ("torque_vectoring", phase, key),
+        )
+
+    drive = ("mid_corner", "exit")
+    active = [value("active", p, "moment_into") for p in drive]
+    split = [value("active", p, "outside_minus_inside") for p in drive]
+    one_pedal = [
+        value(c, p, "moment_into") for c in ("passive", "fixed_split") for p in drive
+    ]
+    learned = (
+        all(math.isfinite(x) and x > 0 for x in active + split)
+        and all(math.isfinite(x) for x in one_pedal)
+        and min(active) > max(one_pedal)
+    )
+    shown = ", ".join(
+        f"{p} {_fmt(m, '.0f')} N m" for p, m in zip(drive, active, strict=True)
+    )
+    return [
+        *lines,
+        "",
+        "What counts as learned torque vectoring: in the driven phases (mid-corner and "
+        "exit) the active car's wheel forces turn it into the corner (a positive "
+        "moment into the turn), made by its torques (the outside wheels' net torque "
+        "above the inside wheels'), and by more than the one-pedal cars' moment, "
+        "which their equal torques leave to load transfer alone. The braking phases "
+        "are not the test: braking every tyre at its grip makes the loaded outside "
+        "wheels brake hardest, a moment out of the turn, for any good driver (the "
+        "classical controller's own lap scores a negative correlation over all "
+        f"phases). Active car: {shown}: "
+        f"**{'learned' if learned else 'not shown'}**.",
+    ]
+
+
 def targets_lines(ev: Evidence) -> list[str]:
     """The study issue's targets, measured."""
     four = ev.median("active", "wheels", "four_wheel_braking")
@@ -1088,6 +1172,10 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         *findings_table(ev.laps),
         "",
         *findings_lines(ev),
+        "",
+        "### Torque vectoring against the references",
+        "",
+        *torque_vectoring_lines(ev),
         "",
         "### Targets",
         "",
