@@ -197,6 +197,7 @@ def policy_kwargs(config: TrainConfig) -> dict[str, Any]:
         "net_arch": {"pi": [], "vf": list(config.value_layers)},
         "activation_fn": torch.nn.ReLU,
         "log_std_init": config.log_std_init,
+        **({"full_std": config.full_std} if config.use_sde else {}),
     }
 
 
@@ -213,6 +214,16 @@ def ppo_kwargs(config: TrainConfig) -> dict[str, Any]:
         raise ValueError(
             "normalize_obs: wrap the env in SB3's VecNormalize(norm_reward=False) "
             "instead"
+        )
+    if config.std_head != "parameter" or config.std_cap_start:
+        raise ValueError(
+            "std_head='network' and the std ceiling (std_cap_*) have no counterpart "
+            "in SB3's PPO"
+        )
+    if config.use_sde and config.learn_features:
+        raise ValueError(
+            "learn_features: SB3's ActorCriticPolicy always detaches the gSDE "
+            "features (learn_features=False)"
         )
     if config.batch_size % config.minibatch_size:
         raise ValueError(
@@ -233,6 +244,8 @@ def ppo_kwargs(config: TrainConfig) -> dict[str, Any]:
         "normalize_advantage": config.normalize_advantage,
         "learning_rate": config.lr_start,
         "seed": config.seed,
+        "use_sde": config.use_sde,
+        "sde_sample_freq": config.sde_sample_freq,
     }
 
 
