@@ -376,3 +376,35 @@ def test_torque_vectoring_by_hand_and_mirrored():
     for p in ("mid_corner", "exit"):
         for k, v in tv[p].items():
             assert tm[p][k] == pytest.approx(v, nan_ok=True), (p, k)
+
+
+def test_phase_gain_by_hand():
+    """Percent gain of a over b per phase: 100 (a / b - 1); None where b has none."""
+
+    def run(values):
+        return {"phases": {p: {"mean": m, "p90": q} for p, (m, q) in values.items()}}
+
+    a = run(
+        {
+            "braking": (1.2, 1.5),
+            "turn_in": (0.9, 1.0),
+            "mid_corner": (1.0, 1.1),
+            "exit": (0.5, 0.6),
+        }
+    )
+    b = run(
+        {
+            "braking": (1.0, 1.2),
+            "turn_in": (1.0, 1.25),
+            "mid_corner": (1.0, 1.0),
+            "exit": (float("nan"), 0.0),
+        }
+    )
+    g = an.phase_gain(a, b)
+    assert g["braking"]["mean"] == pytest.approx(20.0)
+    assert g["braking"]["p90"] == pytest.approx(25.0)
+    assert g["turn_in"]["mean"] == pytest.approx(-10.0)
+    assert g["turn_in"]["p90"] == pytest.approx(-20.0)
+    assert g["mid_corner"]["mean"] == pytest.approx(0.0)
+    assert g["mid_corner"]["p90"] == pytest.approx(10.0)
+    assert g["exit"] == {"mean": None, "p90": None}

@@ -120,12 +120,15 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
             "turns",
             "groups",
             "wheels",
+            "torque_vectoring",
             "findings",
         }
         assert tuple(run["findings"]) == analysis.FINDING_KEYS
         assert set(run["phases"]) == set(analysis.PHASES)
         assert run["gg_envelope"]["area"] >= 0.0
-    # Both sources drive the same lap: zero gain wherever a phase has samples.
+    # Both sources drive the same lap (the same compiled evaluation program): zero
+    # gain wherever a phase has samples. The gain's formula is checked by hand in
+    # tests/test_analysis.py::test_phase_gain_by_hand.
     (gain,) = report["phase_gain_percent"].values()
     for v in gain.values():
         assert v["mean"] is None or v["mean"] == pytest.approx(0.0)
