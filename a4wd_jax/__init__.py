@@ -8,7 +8,11 @@ Layers (imports point downward only):
 * environment, learning and analysis build on those.
 """
 
+from a4wd_jax import quiet as _quiet
+
 __version__ = "0.1.0"
+
+_quiet.install()  # brax's optional MuJoCo-warp import prints two lines: not those
 
 
 def __getattr__(name: str):
