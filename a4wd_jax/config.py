@@ -35,7 +35,7 @@ import math
 from dataclasses import dataclass
 
 from a4wd_jax.cars import KINDS as CAR_KINDS
-from a4wd_jax.distributions import GAUSSIAN, check_kind
+from a4wd_jax.distributions import BRAX_MIN_STD, GAUSSIAN, check_kind
 
 PAPER_ROLLOUT = 24 * 2048  # samples per rollout in the study
 
@@ -280,6 +280,14 @@ class TrainConfig:
                 raise ValueError(
                     "use_sde sets the spread itself: std_head must be 'parameter'"
                 )
+        if self.policy_dist == "brax_tanh_normal" and not (
+            math.exp(self.log_std_init) > BRAX_MIN_STD
+        ):
+            raise ValueError(
+                f"brax_tanh_normal's scale is softplus(raw) + {BRAX_MIN_STD}: "
+                f"log_std_init must be above log({BRAX_MIN_STD}), got "
+                f"{self.log_std_init}"
+            )
         if self.sde_sample_freq == 0 or self.sde_sample_freq < -1:
             raise ValueError(
                 "sde_sample_freq must be -1 (once per rollout) or a positive number "

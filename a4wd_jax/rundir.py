@@ -165,6 +165,21 @@ def check_resumable(old: TrainConfig, new: TrainConfig) -> dict:
             f"{name}={changes[name][0]!r}); only {', '.join(RESUMABLE)} can: start a "
             "new run for the other fields"
         )
+    if "total_steps" in changes:
+        bound = [
+            name
+            for name, horizon, used in (
+                ("lr_horizon", old.lr_horizon, True),
+                ("std_cap_horizon", old.std_cap_horizon, bool(old.std_cap_start)),
+            )
+            if used and not horizon
+        ]
+        if bound:
+            raise RunDirError(
+                f"total_steps cannot change on resume: {bound[0]} = 0 makes the run's "
+                f"budget ({old.total_steps}) its schedule's horizon; start a new run, "
+                "or one with an explicit horizon"
+            )
     return changes
 
 

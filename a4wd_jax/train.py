@@ -196,10 +196,11 @@ class Trainer:
 
     def eval_offsets(self) -> np.ndarray:
         """[m] the lateral start offsets of an evaluation's deterministic laps: 0
-        first (the unperturbed lap), then ``eval_laps - 1`` offsets evenly spread
-        over ``+-eval_offset``."""
-        k, delta = self.config.eval_laps, self.config.eval_offset
-        rest = np.linspace(-delta, delta, k - 1) if k > 2 else [delta] * (k - 1)
+        first (the unperturbed lap), then ``n = eval_laps - 1`` offsets evenly
+        spread over ``+-eval_offset`` (for an odd ``n`` the first ``n`` points of
+        the ``n + 1``-point grid, so that no offset repeats the unperturbed lap)."""
+        n, delta = self.config.eval_laps - 1, self.config.eval_offset
+        rest = np.linspace(-delta, delta, n + n % 2)[:n] if n else []
         return np.asarray([0.0, *rest], np.float32)
 
     def _policy_laps(self, params, obs_stats, cap, key):
@@ -208,8 +209,13 @@ class Trainer:
         Lap ``i < eval_laps`` drives the deterministic action from a standing start
         offset laterally by ``eval_offsets()[i]``; the ``eval_sampled_laps`` after
         them drive the policy's samples (the training distribution: the std ceiling
-        ``cap`` of the current step, gSDE matrices redrawn as in the rollout) from
-        the unperturbed start.
+        ``cap`` of the current step, gSDE matrices redrawn every
+        ``sde_sample_freq`` steps or, with -1, every ``rollout_steps``) from the
+        unperturbed start. Every lap starts standing on the start line, the
+        study's evaluation, also for a run trained on random starts. ``key`` draws
+        the sampled laps' noise (:meth:`evaluate_policy` passes the same key at
+        every evaluation: common random numbers, so two evaluations differ by the
+        policy only).
 
         Returns:
           (telemetry, metrics, alive, std, saturated), each ``[laps, T, ...]``.

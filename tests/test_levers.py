@@ -224,6 +224,22 @@ def test_std_ceiling_binds_in_training(tmp_path):
         assert i < 2 or float(m["entropy"][0]) < A * (0.5 + 0.5 * math.log(2 * math.pi))
 
 
+def test_a_budget_horizon_keeps_the_budget_on_resume():
+    """lr_horizon 0 (or a ceiling over the budget) ties the schedule to
+    total_steps: changing it on resume would bend the schedule mid-run."""
+    from a4wd_jax import rundir
+
+    for fields in ({"lr_horizon": 0.0}, {"std_cap_start": 1.0, "std_cap_end": 0.1}):
+        old = cfg.preset("tiny", total_steps=1000, **fields)
+        new = cfg.preset("tiny", total_steps=2000, **fields)
+        with pytest.raises(rundir.RunDirError, match="total_steps cannot change"):
+            rundir.check_resumable(old, new)
+    explicit = {"std_cap_start": 1.0, "std_cap_end": 0.1, "std_cap_horizon": 500.0}
+    old = cfg.preset("tiny", total_steps=1000, **explicit)
+    new = cfg.preset("tiny", total_steps=2000, **explicit)
+    assert rundir.check_resumable(old, new) == {"total_steps": [1000, 2000]}
+
+
 def test_learning_rate_horizon_zero_is_the_run_budget():
     config = cfg.preset(
         "tiny", lr_start=3e-4, lr_end=1e-4, lr_horizon=0.0, total_steps=2000
@@ -247,6 +263,7 @@ def test_learning_rate_horizon_zero_is_the_run_budget():
         ({"lr_horizon": -1.0}, "lr_horizon >= 0"),
         ({"eval_laps": 0}, "eval_laps"),
         ({"eval_offset": -0.001}, "eval_offset"),
+        ({"policy_dist": "brax_tanh_normal", "log_std_init": -8.0}, "above log"),
     ],
 )
 def test_bad_lever_settings_are_named(changes, words):
@@ -261,15 +278,6 @@ def test_offset_start_is_the_standing_start_moved_sideways():
     env = env_mod.make_env("active")
     zero = jnp.float32(0.0)
     standing = env.reset(jax.random.PRNGKey(0))
-    same = env_mod.start_state(
-        env.params, env.track, env.config, zero, zero, zero, zero
-    )
-    for a, b in zip(
-        jax.tree_util.tree_leaves(standing),
-        jax.tree_util.tree_leaves(same),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     moved = env_mod.start_state(
         env.params, env.track, env.config, zero, jnp.float32(0.001), zero, zero
     )
@@ -281,7 +289,9 @@ def test_offset_start_is_the_standing_start_moved_sideways():
     np.testing.assert_allclose(
         [dx, dy], [-math.sin(heading) * 1e-3, math.cos(heading) * 1e-3], atol=2e-5
     )
+    assert float(c1.yaw) == float(c0.yaw) and float(c1.vx) == 0.0
     assert float(moved.pipeline_state.d) == pytest.approx(1e-3, abs=2e-5)
+    assert float(moved.pipeline_state.s) == pytest.approx(0.0, abs=2e-5)
 
 
 def test_median_lap_counts_unfinished_laps_as_infinitely_slow():
@@ -331,15 +341,22 @@ def test_evaluation_summary_by_hand():
     assert s["eval_saturated_steer"] == 0.75 and s["eval_saturated_pedal"] == 0.25
 
 
-def test_eval_offsets_start_with_the_unperturbed_lap():
-    for k, want in (
+def test_eval_offsets_start_with_the_unperturbed_lap_and_never_repeat_it():
+    d = 1e-3
+    cases = (
         (1, [0.0]),
-        (2, [0.0, 1e-3]),
-        (5, [0, -1e-3, -1e-3 / 3, 1e-3 / 3, 1e-3]),
-    ):
+        (2, [0.0, -d]),
+        (3, [0.0, -d, d]),
+        (4, [0.0, -d, -d / 3, d / 3]),
+        (5, [0.0, -d, -d / 3, d / 3, d]),
+        (6, [0.0, -d, -0.6 * d, -0.2 * d, 0.2 * d, 0.6 * d]),
+    )
+    for k, want in cases:
         trainer = train.Trainer.__new__(train.Trainer)
         trainer.config = cfg.preset("tiny", eval_laps=k)
-        np.testing.assert_allclose(trainer.eval_offsets(), want, rtol=1e-6)
+        got = trainer.eval_offsets()
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12)
+        assert len(set(got.tolist())) == k  # every lap from its own start
 
 
 def test_the_unperturbed_evaluation_lap_is_the_single_deterministic_lap():

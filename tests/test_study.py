@@ -403,5 +403,18 @@ def test_levers_runs_cover_every_car_and_seed_per_option(study):
         option = r.name.split("_")[0]
         assert {k: r.overrides[k] for k in study.LEVERS[option]} == study.LEVERS[option]
         assert r.overrides["total_steps"] == 1000
-    # Two workers share the runs without overlap.
-    assert set(names[0::2]).isdisjoint(names[1::2])
+
+
+def test_levers_workers_split_the_runs(study, capsys):
+    """`--worker I/N` trains every N-th run from the I-th: two workers' lists are
+    disjoint and together the whole stage, in its order."""
+    listed = []
+    for worker in ("0/2", "1/2"):
+        assert study.main(["levers", "--list", "--worker", worker]) == 0
+        out = capsys.readouterr().out
+        listed.append([line.split(":")[0] for line in out.splitlines() if ":" in line])
+    every = [r.name for r in study.levers_runs(study.LEVERS_BUDGET)]
+    assert listed[0] == every[0::2] and listed[1] == every[1::2]
+    assert sorted(listed[0] + listed[1]) == sorted(every)
+    with pytest.raises(SystemExit):
+        study.main(["levers", "--list", "--worker", "2/2"])
