@@ -98,3 +98,40 @@ def test_table_ratios_from_made_up_measurements():
     assert rows["ours, one process per core, 2048 envs each"][0] == "210,000"
     assert rows["ours (2048 envs, one process) / TORCS per machine"][0] == "4.00"
     assert rows["ours (one process per core) / TORCS per machine"][0] == "7.00"
+
+
+def test_network_flops_agree_with_xlas_own_count():
+    """A second count of the same work: XLA's cost analysis of the compiled forward
+    pass and of the loss's gradient. XLA counts each dot as 2 M N K FLOPs plus one
+    FLOP per bias add and per ReLU output (and a few for the log-std concat and
+    the value's reshape), so its forward count lies between the analytic dense
+    count and that count plus 3 FLOPs per layer output; the gradient costs about
+    twice the forward pass more (SB3's and our "3 passes")."""
+    import jax
+    import jax.numpy as jnp
+
+    from a4wd_jax import config as cfg
+    from a4wd_jax.networks import ActorCritic
+
+    n = 64
+    for preset in ("paper", "cpu"):
+        c = cfg.preset(preset)
+        model = ActorCritic(action_size=5, trunk=c.trunk, value_layers=c.value_layers)
+        obs = jnp.ones((n, 28))
+        params = model.init(jax.random.PRNGKey(0), obs)
+        forward = jax.jit(model.apply).lower(params, obs).compile().cost_analysis()
+        forward = forward[0] if isinstance(forward, list) else forward
+
+        def loss(p):
+            head, value = model.apply(p, obs)
+            return jnp.sum(head**2) + jnp.sum(value**2)
+
+        grad = jax.jit(jax.grad(loss)).lower(params).compile().cost_analysis()
+        grad = grad[0] if isinstance(grad, list) else grad
+        analytic = bench_run().network_flops(preset)["forward_flops_per_sample"]
+        outputs = sum(c.trunk) + sum(c.value_layers) + 5 + 1
+        per_sample = forward["flops"] / n
+        assert analytic <= per_sample <= analytic + 3 * outputs, (preset, per_sample)
+        # Backward: about two forward passes (weight and input gradients).
+        backward = grad["flops"] / n - per_sample
+        assert 1.8 * analytic <= backward <= 2.3 * analytic, (preset, backward)
