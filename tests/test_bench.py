@@ -122,7 +122,7 @@ def test_network_flops_agree_with_xlas_own_count():
         forward = jax.jit(model.apply).lower(params, obs).compile().cost_analysis()
         forward = forward[0] if isinstance(forward, list) else forward
 
-        def loss(p):
+        def loss(p, model=model, obs=obs):
             head, value = model.apply(p, obs)
             return jnp.sum(head**2) + jnp.sum(value**2)
 
