@@ -46,3 +46,14 @@ def shared_file(*parts: str) -> Path:
     if not path.exists():
         pytest.skip(f"reference data not found: {path}")
     return path
+
+
+@pytest.fixture(scope="module")
+def oval(tmp_path_factory) -> str:
+    """A short simple track: a 100 m x 30 m-radius oval, 12 m wide (388 m), as a
+    track table file (the path)."""
+    from a4wd_jax import track as trk
+
+    path = tmp_path_factory.mktemp("tracks") / "oval"
+    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
+    return str(path.with_suffix(".npz"))

@@ -25,7 +25,6 @@ from flax import serialization
 from a4wd_jax import analysis, analyze, cars, dynamics, evaluate, train
 from a4wd_jax import env as E  # noqa: N812
 from a4wd_jax import gym as agym
-from a4wd_jax import track as trk
 
 MOTOR_PEAK = 1470.21875  # [N m] 517 * 3.5 * 3.25 / 4
 BRAKES = np.array([5848.2, 5848.2, 2163.15, 2163.15])  # [N m] FL, FR, RL, RR
@@ -36,14 +35,6 @@ EQ2_ZERO, EQ2_FULL = 0.04, (1.0 / 15.0 - 0.2) ** 2
 PEDAL = np.concatenate([np.ones(44), np.full(6, 0.37), np.full(6, -0.5), -np.ones(8)])
 STEER = np.where(np.arange(PEDAL.size) >= 44, 0.05, 0.0)
 ACTIONS = np.stack([STEER, PEDAL], axis=1).astype(np.float32)  # [64, 2]
-
-
-@pytest.fixture(scope="module")
-def oval(tmp_path_factory) -> str:
-    """A 100 m x 30 m-radius oval, 12 m wide (388 m), as in tests/test_train.py."""
-    path = tmp_path_factory.mktemp("tracks") / "oval"
-    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
-    return str(path.with_suffix(".npz"))
 
 
 def _rollout(env, actions):

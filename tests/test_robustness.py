@@ -20,17 +20,9 @@ import pytest
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import config as cfg
 from a4wd_jax import evaluate, rundir, train
-from a4wd_jax import track as trk
 
 REPO = Path(__file__).resolve().parents[1]
 VOLATILE = {"wall_time", "env_steps_per_s"}  # the only columns that may differ
-
-
-@pytest.fixture(scope="module")
-def oval(tmp_path_factory) -> str:
-    path = tmp_path_factory.mktemp("tracks") / "oval"
-    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
-    return str(path.with_suffix(".npz"))
 
 
 def tiny_args(oval: str, out: Path, total: int = 256) -> list[str]:

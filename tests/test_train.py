@@ -19,14 +19,6 @@ from a4wd_jax import train
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def oval(tmp_path_factory) -> str:
-    """A short simple track: a 100 m x 30 m-radius oval, 12 m wide (388 m)."""
-    path = tmp_path_factory.mktemp("tracks") / "oval"
-    trk.save_table(trk.stadium(100.0, 30.0, 12.0), path, {"source": "test oval"})
-    return str(path.with_suffix(".npz"))
-
-
 def tiny(oval, **changes) -> cfg.TrainConfig:
     return cfg.preset(
         "tiny", track=oval, finish_distance=300.0, time_limit=20.0, **changes
