@@ -149,23 +149,25 @@ def random_inputs(name: str, n: int, seed: int) -> dict[str, np.ndarray]:
     return inputs
 
 
-def to_state(params, inputs, dtype):
-    """The VehicleState, controls and Surface of ``inputs`` (batched)."""
+def vehicle_state(params, fields, dtype):
+    """The VehicleState of the golden file's ``fields`` (the names of
+    :func:`flatten_step_output` without ``state.``), batched or not: the one decoder
+    of the file, used by this script and by tests/test_golden.py."""
     import jax.numpy as jnp
 
     from a4wd_jax import dynamics
     from a4wd_jax import powertrain as pt
 
-    f = lambda k: jnp.asarray(inputs[k], dtype)  # noqa: E731
+    f = lambda k: jnp.asarray(fields[k], dtype)  # noqa: E731
     if dynamics.is_passive(params):
         drive = pt.GearboxState(
-            gear=jnp.asarray(inputs["gear"], jnp.int32),
+            gear=jnp.asarray(fields["gear"], jnp.int32),
             shift_timer=f("shift_timer"),
             engine_omega=f("engine_omega"),
         )
     else:
         drive = pt.MotorState()
-    state = dynamics.VehicleState(
+    return dynamics.VehicleState(
         x=f("x"),
         y=f("y"),
         yaw=f("yaw"),
@@ -178,10 +180,19 @@ def to_state(params, inputs, dtype):
         ay=f("ay"),
         powertrain=drive,
     )
+
+
+def to_state(params, inputs, dtype):
+    """The VehicleState, controls and Surface of ``inputs`` (batched)."""
+    import jax.numpy as jnp
+
+    from a4wd_jax import dynamics
+
+    f = lambda k: jnp.asarray(inputs[k], dtype)  # noqa: E731
     surface = dynamics.Surface(
         friction=f("friction"), rolling_resistance=f("rolling_resistance")
     )
-    return state, f("controls"), surface
+    return vehicle_state(params, inputs, dtype), f("controls"), surface
 
 
 def flatten_step_output(new_state, info) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ the quantity's largest magnitude along it, for the same reason.
 
 from __future__ import annotations
 
-import dataclasses
+import importlib.util
 from pathlib import Path
 
 import jax
@@ -31,7 +31,6 @@ import numpy as np
 import pytest
 
 from a4wd_jax import cars, dynamics
-from a4wd_jax import powertrain as pt
 
 GOLDEN = Path(__file__).parent / "data" / "golden_dynamics.npz"
 CARS = ("active", "passive")
@@ -48,42 +47,18 @@ def _get(arrays, prefix):
     return {k[n:]: v for k, v in arrays.items() if k.startswith(prefix)}
 
 
-def _state(params, fields, dtype):
-    f = lambda k: jnp.asarray(fields[k], dtype)  # noqa: E731
-    if dynamics.is_passive(params):
-        drive = pt.GearboxState(
-            gear=jnp.asarray(fields["gear"], jnp.int32),
-            shift_timer=f("shift_timer"),
-            engine_omega=f("engine_omega"),
-        )
-    else:
-        drive = pt.MotorState()
-    return dynamics.VehicleState(
-        x=f("x"),
-        y=f("y"),
-        yaw=f("yaw"),
-        vx=f("vx"),
-        vy=f("vy"),
-        yaw_rate=f("yaw_rate"),
-        wheel_omega=f("wheel_omega"),
-        steer=f("steer"),
-        ax=f("ax"),
-        ay=f("ay"),
-        powertrain=drive,
-    )
+def _make_golden():
+    """experiments/make_golden.py, the owner of the golden file's format."""
+    path = Path(__file__).resolve().parents[1] / "experiments" / "make_golden.py"
+    spec = importlib.util.spec_from_file_location("make_golden", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def _flatten(new_state, info):
-    out = {}
-    for fld in dataclasses.fields(new_state):
-        value = getattr(new_state, fld.name)
-        if fld.name == "powertrain":
-            for sub in dataclasses.fields(value):
-                out[f"state.{sub.name}"] = np.asarray(getattr(value, sub.name))
-        else:
-            out[f"state.{fld.name}"] = np.asarray(value)
-    out.update({f"info.{k}": np.asarray(v) for k, v in info.items()})
-    return out
+FORMAT = _make_golden()
+_state = FORMAT.vehicle_state
+_flatten = FORMAT.flatten_step_output
 
 
 def _compare(got, want, rtol, floor, pos_floor):
