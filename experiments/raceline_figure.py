@@ -6,7 +6,7 @@ Left: the road (edges), the centre line and the race line, with the start and th
 standing-start lap's finish (where the race line crosses the centre line's
 s = 3900 m). Right: curvature against the centre line's arc length for both lines,
 and the race line's lateral offset in its corridor (edges less the margin).
-Prints the figures quoted in the README.
+Prints the figures quoted in docs/tracks_and_lidar.md.
 """
 
 from __future__ import annotations

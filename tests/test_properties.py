@@ -9,7 +9,7 @@ with the pedal cars' two-component action), with hypothesis:
   on the action with non-finite entries as 0 and |a| capped at 1e3;
   ``metrics["nonfinite_actions"]`` counts the non-finite entries; and the car is
   driven as by the sanitised action ``clip(where(isfinite(a), a, 0), -1, 1)``
-  (README "Action": "NaN/inf entries are treated as 0", "the car is driven by
+  (docs/environment.md "Action": "NaN/inf entries are treated as 0", "the car is driven by
   clip(a, -1, 1)");
 * from random valid states (speeds up to 90 m/s in any direction, any heading
   relative to the track, wheel spins from locked to 3 x free rolling, the CG on the
@@ -18,7 +18,7 @@ with the pedal cars' two-component action), with hypothesis:
   wheel is the documented zone's, and the reported termination is the one that the
   documented conditions give on the step's result, by priority.
 
-Termination codes (README "Terminations", ``a4wd_jax.env.TERMINATIONS``): the 0/1
+Termination codes (docs/environment.md "Terminations", ``a4wd_jax.env.TERMINATIONS``): the 0/1
 flags ``metrics["term_*"]`` ``finish`` (+100), ``damage``, ``off_track``,
 ``turned_back``, ``backwards``, ``low_progress`` (-10 each), in that priority, and
 ``non_finite`` (0, overrides all); at most one is set, and it sets ``done`` = 1 with
@@ -396,7 +396,7 @@ def _assert_actions_sanitised(raw, twin, actions, where):
         err_msg=where,
     )
     # Same termination, except low progress: it reads the episode reward, which
-    # includes Eq. 2 of the action as received (README "Readings").
+    # includes Eq. 2 of the action as received (docs/environment.md "Readings").
     flags, flags_twin = _flags(raw.metrics), _flags(twin.metrics)
     low = NAMES.index("low_progress")
     same = (_reason(flags) != low) & (_reason(flags_twin) != low)
@@ -404,7 +404,7 @@ def _assert_actions_sanitised(raw, twin, actions, where):
 
 
 def _expected_termination(before, after):
-    """The documented conditions (README "Terminations") on a step's result.
+    """The documented conditions (docs/environment.md "Terminations") on a step's result.
 
     Returns ([n] index into TERMINATIONS of the first that holds, -1 for none; [n]
     True where a condition up to that one lies within float tolerance of its bound).

@@ -632,7 +632,7 @@ def sb3_vs_ours(args, train: dict, log: list) -> None:
     if missing:
         print(
             f"  SB3: skipped ({', '.join(missing)} not installed; "
-            "pip install -e '.[bench]', see the README)"
+            "pip install -e '.[bench]', see docs/benchmarks.md)"
         )
         return
     n = args.sb3_envs
