@@ -149,8 +149,8 @@ def test_standing_start_accelerates_like_the_active_car_at_full_torque(rollouts)
     (_, tel, _, _), _ = rollouts
     # From rest every wheel gets the motor's peak torque (below the base speed).
     np.testing.assert_allclose(tel["drive_torque"][0], [MOTOR_PEAK] * 4, rtol=1e-6)
-    # 0-100 km/h: the active car's 2.15 s (docs/physics.md checks, tests/test_dynamics.py),
-    # here seen at the 0.05 s agent steps.
+    # 0-100 km/h: the active car's 2.15 s (docs/physics.md checks,
+    # tests/test_dynamics.py), here seen at the 0.05 s agent steps.
     first = tel["time"][np.argmax(tel["speed"] >= 100 / 3.6)]
     assert 2.05 <= first <= 2.20, first
 

@@ -9,8 +9,8 @@ with the pedal cars' two-component action), with hypothesis:
   on the action with non-finite entries as 0 and |a| capped at 1e3;
   ``metrics["nonfinite_actions"]`` counts the non-finite entries; and the car is
   driven as by the sanitised action ``clip(where(isfinite(a), a, 0), -1, 1)``
-  (docs/environment.md "Action": "NaN/inf entries are treated as 0", "the car is driven by
-  clip(a, -1, 1)");
+  (docs/environment.md "Action": "NaN/inf entries are treated as 0", "the car is
+  driven by clip(a, -1, 1)");
 * from random valid states (speeds up to 90 m/s in any direction, any heading
   relative to the track, wheel spins from locked to 3 x free rolling, the CG on the
   road, its border or the side zone, up to and beyond the off-track limit, any step
@@ -18,8 +18,8 @@ with the pedal cars' two-component action), with hypothesis:
   wheel is the documented zone's, and the reported termination is the one that the
   documented conditions give on the step's result, by priority.
 
-Termination codes (docs/environment.md "Terminations", ``a4wd_jax.env.TERMINATIONS``): the 0/1
-flags ``metrics["term_*"]`` ``finish`` (+100), ``damage``, ``off_track``,
+Termination codes (docs/environment.md "Terminations",
+``a4wd_jax.env.TERMINATIONS``): the 0/1 flags ``metrics["term_*"]`` ``finish`` (+100), ``damage``, ``off_track``,
 ``turned_back``, ``backwards``, ``low_progress`` (-10 each), in that priority, and
 ``non_finite`` (0, overrides all); at most one is set, and it sets ``done`` = 1 with
 ``info["truncation"]`` = 0. The time limit (3000 agent steps) is ``done`` = 1 with
@@ -404,7 +404,8 @@ def _assert_actions_sanitised(raw, twin, actions, where):
 
 
 def _expected_termination(before, after):
-    """The documented conditions (docs/environment.md "Terminations") on a step's result.
+    """The documented conditions (docs/environment.md "Terminations") on a step's
+    result.
 
     Returns ([n] index into TERMINATIONS of the first that holds, -1 for none; [n]
     True where a condition up to that one lies within float tolerance of its bound).
