@@ -18,10 +18,10 @@ with the pedal cars' two-component action), with hypothesis:
   wheel is the documented zone's, and the reported termination is the one that the
   documented conditions give on the step's result, by priority.
 
-Termination codes (docs/environment.md "Terminations",
-``a4wd_jax.env.TERMINATIONS``): the 0/1 flags ``metrics["term_*"]`` ``finish``
-(+100), ``damage``, ``off_track``, ``turned_back``, ``backwards``,
-``low_progress`` (-10 each), in that priority, and ``non_finite`` (0, overrides all); at most one is set, and it sets ``done`` = 1 with
+Termination codes (docs/environment.md "Terminations", ``a4wd_jax.env.TERMINATIONS``):
+the 0/1 flags ``metrics["term_*"]`` ``finish`` (+100), ``damage``, ``off_track``,
+``turned_back``, ``backwards``, ``low_progress`` (-10 each), in that priority, and
+``non_finite`` (0, overrides all); at most one is set, and it sets ``done`` = 1 with
 ``info["truncation"]`` = 0. The time limit (3000 agent steps) is ``done`` = 1 with
 ``info["truncation"]`` = 1 and no flag.
 
