@@ -1279,13 +1279,20 @@ def summarize_levers() -> str:
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     want = len(LEVERS_SEEDS) * len(LEVERS_CARS)
+
+    def complete(rs):
+        return sum(r["env_steps"] >= r["budget"] for r in rs)
+
+    # Ranked only once every option of the stage has its complete runs.
+    done = set(options) >= set(LEVERS) and all(
+        complete(options[o]) == want for o in LEVERS
+    )
     ranked = sorted(options.items(), key=lambda kv: lever_score(kv[1]))
     for rank, (opt, rs) in enumerate(ranked, start=1):
         sc = lever_score(rs)
-        complete = sum(r["env_steps"] >= r["budget"] for r in rs)
         lines.append(
-            f"| {opt} | {len(rs)} | {complete} | {_fmt(sc[0], '.3f')} | {-sc[1]} | "
-            f"{_fmt(-sc[2], '.0f')} | {rank if complete == want else 'partial'} |"
+            f"| {opt} | {len(rs)} | {complete(rs)} | {_fmt(sc[0], '.3f')} | {-sc[1]} | "
+            f"{_fmt(-sc[2], '.0f')} | {rank if done else 'partial'} |"
         )
     return "\n".join(lines)
 
