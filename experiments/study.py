@@ -392,7 +392,13 @@ def score(runs: list[dict]) -> tuple:
     3. then the median of the best deterministic evaluation distance (more is
        better).
     """
-    laps = [r["best_lap"] if math.isfinite(r["best_lap"]) else math.inf for r in runs]
+    return _median_then_count_then_distance(runs, "best_lap")
+
+
+def _median_then_count_then_distance(runs: list[dict], key: str) -> tuple:
+    """Both stages' criterion on ``r[key]`` (no value: infinitely slow): its median,
+    then more runs with a value, then the furthest median distance."""
+    laps = [r[key] if math.isfinite(r[key]) else math.inf for r in runs]
     dist = [d if math.isfinite(d := r["max_distance"]) else -math.inf for r in runs]
     return (
         statistics.median(laps),
@@ -1241,13 +1247,7 @@ def lever_summary(run_dir: Path) -> dict:
 def lever_score(runs: list[dict]) -> tuple:
     """RESULTS.md §4's criterion (smaller is better): the median ratio of best median
     lap to QSS lap, then more runs with a median lap, then the furthest distance."""
-    ratios = [r["ratio"] for r in runs]
-    dist = [d if math.isfinite(d := r["max_distance"]) else -math.inf for r in runs]
-    return (
-        statistics.median(ratios),
-        -sum(math.isfinite(x) for x in ratios),
-        -statistics.median(dist),
-    )
+    return _median_then_count_then_distance(runs, "ratio")
 
 
 def summarize_levers() -> str:
