@@ -775,21 +775,6 @@ def seed_band(curves) -> dict:
     }
 
 
-def json_safe(obj):
-    """``obj`` with NaN/inf floats as None and numpy scalars/arrays as Python values."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
 # Telemetry files.
 
 CAR_KEY = "car"  # the car kind's name in a telemetry .npz (a 0-d string array)

@@ -25,9 +25,15 @@ lap is its active lap.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from a4wd_jax import cars, envelopes, qss, raceline, tire
+from a4wd_jax import powertrain as pt
+from a4wd_jax import track as trk
 from a4wd_jax.pytree import pytree_dataclass
 from a4wd_jax.wrappers import run_episode
 
@@ -155,8 +161,6 @@ class Plan:
 
 def scaled_envelope(env, lateral: float, drive: float, brake: float):
     """An envelope with its lateral, driving and braking limits scaled (a margin)."""
-    import dataclasses
-
     return dataclasses.replace(
         env,
         a_y_max=env.a_y_max * lateral,
@@ -178,22 +182,18 @@ def make_plan(car: str, track, margin: dict | None = None, spacing: float = 1.0)
     Args:
       car: a car kind (:data:`a4wd_jax.cars.KINDS`). track: a loaded `Track`.
     """
-    import numpy as np
-
-    from a4wd_jax import cars, raceline, references
-
     margin = PLAN_MARGIN if margin is None else margin
     line = raceline.min_curvature(track)
-    env = scaled_envelope(references.envelope(car), **margin)
+    env = scaled_envelope(envelopes.envelope(car), **margin)
     r = line.resample(spacing)
-    prof = references.qss_profile(env, r["s"], r["curvature"], v_start=0.0)
+    prof = qss.qss_profile(env, r["s"], r["curvature"], v_start=0.0)
     return Plan(
         line=line.as_track(track, spacing),
         hint_s=jnp.asarray(line.s, jnp.float32),
         centre_length=jnp.asarray(line.centre_length, jnp.float32),
         v_ref=jnp.asarray(np.maximum(prof["v"], 3.0), jnp.float32),
         a_ref=jnp.asarray(prof["a_x"], jnp.float32),
-        peak_slip=jnp.asarray(references.peak_slip(cars.make(car)), jnp.float32),
+        peak_slip=jnp.asarray(envelopes.peak_slip(cars.make(car)), jnp.float32),
     )
 
 
@@ -203,8 +203,6 @@ def locate_on_line(plan: Plan, telemetry: dict, lever) -> tuple:
     The search starts at the line's crossing of the normal through the car's
     centre-line ``s`` and covers 24 m either way (`a4wd_jax.track.project`).
     """
-    from a4wd_jax import track as trk
-
     n = plan.hint_s.shape[0]
     i = jnp.floor(telemetry["s"] / (plan.centre_length / n)).astype(jnp.int32) % n
     yaw = telemetry["yaw"]
@@ -220,8 +218,6 @@ def steering_command(plan: Plan, telemetry: dict, params, gains: ClassicalGains)
     with ``d_f`` the front axle's offset from the line and ``e_course`` the angle
     between the velocity and the line (the body slip included).
     """
-    from a4wd_jax import track as trk
-
     lf = params.wheel_x[0]
     wheelbase = params.wheel_x[0] - params.wheel_x[2]
     s, d, heading = locate_on_line(plan, telemetry, lf)
@@ -238,8 +234,6 @@ def steering_command(plan: Plan, telemetry: dict, params, gains: ClassicalGains)
 
 def acceleration_command(plan: Plan, s_line, telemetry: dict, gains: ClassicalGains):
     """[m/s^2] the QSS profile's a_x ahead plus a proportional speed loop."""
-    from a4wd_jax import track as trk
-
     v = telemetry["vx"]
     ahead = s_line + jnp.maximum(v, 0.0) * gains.speed_preview
     v_ref = trk.interp(plan.line, plan.v_ref, ahead)
@@ -257,8 +251,6 @@ def yaw_rate_reference(delta, v, params, gains: ClassicalGains, a_y_limit):
 
 def wheel_grip(telemetry: dict, params, gains: ClassicalGains) -> jax.Array:
     """[N] (4,) the longitudinal force each tyre can add beside its lateral force."""
-    from a4wd_jax import tire
-
     fz = jnp.maximum(telemetry["fz"], 0.0)
     peak = tire.friction_coefficient(fz, params.tire) * params.tire.camber_factor * fz
     peak = gains.grip_margin * peak
@@ -293,8 +285,6 @@ def slip_cut(torque, slip_ratio, limit, gains: ClassicalGains) -> jax.Array:
 
 def torque_action(torque, omega, params) -> jax.Array:
     """[-1, 1] (4,) the active car's wheel actions for wheel torques ``torque``."""
-    from a4wd_jax import powertrain as pt
-
     t_drive = pt.motor_torque_limit(omega, params.powertrain)
     act = jnp.where(torque >= 0.0, torque / t_drive, torque / params.brake_torque)
     return jnp.clip(act, -1.0, 1.0)
@@ -304,8 +294,6 @@ def full_drive_torque(telemetry: dict, params, passive: bool) -> jax.Array:
     """[N m] (4,) each wheel's drive torque at full pedal now: the motors' limits
     (fixed split), or the passive car's full-throttle torque in its gear shared
     equally (the coupler and differentials move it; the speed loop corrects)."""
-    from a4wd_jax import powertrain as pt
-
     omega = telemetry["wheel_omega"]
     if not passive:
         return pt.motor_torque_limit(omega, params.powertrain)

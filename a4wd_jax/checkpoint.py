@@ -1,8 +1,8 @@
 """Checkpoints of a run: the whole training state, and policy exports.
 
 Two kinds of file, each one self-contained unit written atomically (a temporary file,
-flushed and fsynced, then renamed over the old one), so a crash at any moment leaves
-the previous complete file:
+flushed and fsynced, then renamed over the old one: `a4wd_jax.files`), so a crash
+at any moment leaves the previous complete file:
 
 * ``checkpoint.msgpack``: the whole :class:`a4wd_jax.ppo.TrainState` (parameters,
   optimizer, env states, observation statistics, RNG, counters) for ``--resume``, with
@@ -22,45 +22,29 @@ or dtypes do not match the configuration's is refused with the first mismatching
 ``allow_nan=False`` (NaN as null).
 Runs of the first trainer (``checkpoint.npz`` + ``checkpoint.json``, leaves by
 position) are still read by :func:`load_legacy_checkpoint`.
+This module reads and writes files given their paths; which file of a run directory
+holds what is `a4wd_jax.rundir`'s.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import jax
 import numpy as np
 from flax import serialization
 
+from a4wd_jax.files import json_safe, write_atomic
+
 POLICY_FORMAT = 1
 STATE_FORMAT = 2  # format 1: the positional checkpoint.npz of the first trainer
-CHECKPOINT = "checkpoint.msgpack"
-LEGACY = ("checkpoint.npz", "checkpoint.json")
 # Per-step outputs of the env state, recomputed by every step (not stored).
 DERIVED = ("env_state/info/telemetry/", "env_state/info/final_obs")
 
 
 class CheckpointError(ValueError):
     """A checkpoint or policy file is missing, corrupt or does not fit the config."""
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    try:  # make the rename itself durable
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:  # pragma: no cover - directories cannot be fsynced everywhere
-        pass
 
 
 def _gather(tree):
@@ -126,17 +110,15 @@ def _put(value: np.ndarray, ref):
 # The whole training state.
 
 
-def save_checkpoint(run_dir: Path, ts, meta: dict) -> Path:
+def save_checkpoint(path: Path, ts, meta: dict) -> Path:
     """Write the whole training state ``ts`` and ``meta`` (JSON) as one atomic file.
 
     Returns:
-      The checkpoint's path (``run_dir/checkpoint.msgpack``). Only process 0 writes.
+      ``path``. Only process 0 writes (every process gathers its shards).
     """
-    from a4wd_jax.analysis import json_safe
-
     names = list(named_leaves(ts))
     arrays = dict(zip(names, _gather(ts), strict=True))
-    path = Path(run_dir) / CHECKPOINT
+    path = Path(path)
     if jax.process_index() != 0:
         return path
     record = {
@@ -144,9 +126,7 @@ def save_checkpoint(run_dir: Path, ts, meta: dict) -> Path:
         "meta": json.dumps(json_safe(meta), allow_nan=False),
         "state": {k: v for k, v in arrays.items() if not is_derived(k)},
     }
-    _write_atomic(path, serialization.msgpack_serialize(record))
-    for name in LEGACY:  # a converted run keeps one checkpoint, the new one
-        (Path(run_dir) / name).unlink(missing_ok=True)
+    write_atomic(path, serialization.msgpack_serialize(record))
     return path
 
 
@@ -173,7 +153,7 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
     return state, meta
 
 
-def load_checkpoint(run_dir: Path, template) -> tuple:
+def load_checkpoint(path: Path, template) -> tuple:
     """Restore a state with the template's structure, shapes, dtypes and shardings.
 
     ``template`` may hold arrays or ``jax.ShapeDtypeStruct`` (from ``eval_shape``;
@@ -187,15 +167,7 @@ def load_checkpoint(run_dir: Path, template) -> tuple:
       CheckpointError: no checkpoint, a corrupt one, another format, or a key, shape
         or dtype that does not match the template (the first such key is named).
     """
-    run_dir = Path(run_dir)
-    path = run_dir / CHECKPOINT
-    if not path.exists() and (run_dir / LEGACY[0]).exists():
-        return load_legacy_checkpoint(run_dir, template)
-    if not path.exists():
-        raise CheckpointError(
-            f"no checkpoint in {run_dir} (expected {CHECKPOINT}; a run stopped before "
-            "its first checkpoint cannot be resumed: start it again with --overwrite)"
-        )
+    path = Path(path)
     stored, meta = read_checkpoint(path)
     want = {k: v for k, v in named_leaves(template).items() if not is_derived(k)}
     _check_match(stored, want, str(path))
@@ -210,27 +182,23 @@ def load_checkpoint(run_dir: Path, template) -> tuple:
     return jax.tree_util.tree_unflatten(treedef, leaves), meta
 
 
-def checkpoint_meta(run_dir: Path) -> dict | None:
-    """The metadata of ``run_dir``'s checkpoint (either format); None if it has none."""
-    run_dir = Path(run_dir)
-    if (run_dir / CHECKPOINT).exists():
-        return read_checkpoint(run_dir / CHECKPOINT)[1]
-    if (run_dir / LEGACY[1]).exists():
-        try:
-            return json.loads((run_dir / LEGACY[1]).read_text())
-        except ValueError as e:
-            raise CheckpointError(f"{run_dir / LEGACY[1]}: {e}") from None
-    return None
+def read_legacy_meta(path: Path) -> dict:
+    """The metadata (``checkpoint.json``) of a first-trainer checkpoint."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: {e}") from None
 
 
-def load_legacy_checkpoint(run_dir: Path, template) -> tuple:
-    """Read the first trainer's ``checkpoint.npz`` (leaves by position) + JSON."""
-    path = run_dir / LEGACY[0]
+def load_legacy_checkpoint(arrays: Path, meta: Path, template) -> tuple:
+    """Read the first trainer's checkpoint (``arrays``: leaves by position in an
+    ``.npz``; ``meta``: its JSON record) into the template's structure."""
+    path = Path(arrays)
     leaves, treedef = jax.tree_util.tree_flatten(template)
     try:
         with np.load(path) as data:
             stored = [data[f"leaf_{i:05d}"] for i in range(len(data.files))]
-        meta = json.loads((run_dir / LEGACY[1]).read_text())
+        record = json.loads(Path(meta).read_text())
     except (OSError, ValueError, KeyError) as e:
         raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
     if len(stored) != len(leaves):
@@ -245,7 +213,7 @@ def load_legacy_checkpoint(run_dir: Path, template) -> tuple:
                 f"expected {ref.dtype}{list(ref.shape)}"
             )
         restored.append(_put(value, ref))
-    return jax.tree_util.tree_unflatten(treedef, restored), meta
+    return jax.tree_util.tree_unflatten(treedef, restored), record
 
 
 # Policy exports.
@@ -261,8 +229,6 @@ def export_policy(path: Path, params, obs_stats, config, meta: dict) -> Path:
         are stored with the parameters).
       meta: JSON-serialisable record (NaN becomes null).
     """
-    from a4wd_jax.analysis import json_safe
-
     params_np, stats_np = jax.tree_util.tree_unflatten(
         jax.tree_util.tree_structure((params, obs_stats)),
         _gather((params, obs_stats)),
@@ -281,7 +247,7 @@ def export_policy(path: Path, params, obs_stats, config, meta: dict) -> Path:
         },
     }
     if jax.process_index() == 0:
-        _write_atomic(Path(path), serialization.msgpack_serialize(record))
+        write_atomic(Path(path), serialization.msgpack_serialize(record))
     return Path(path)
 
 

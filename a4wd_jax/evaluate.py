@@ -45,28 +45,25 @@ run directory, the same files (default ``--out classical_CAR``), the same summar
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from a4wd_jax import analysis, xla_cache
+from a4wd_jax import baselines, cars, lap_results, rundir, train, xla_cache
+from a4wd_jax import checkpoint as ckpt
+from a4wd_jax import normalization as obs_norm
 from a4wd_jax.config import TrainConfig
-from a4wd_jax.train import split_evaluation
+from a4wd_jax.env import make_env
 
 
 def load_config(run_dir: Path) -> TrainConfig:
-    from a4wd_jax.rundir import RunDir
-
-    return RunDir(run_dir).config()
+    return rundir.RunDir(run_dir).config()
 
 
 def _templates(trainer):
     """Shapes of the network's parameters and of the observation statistics."""
-    from a4wd_jax import normalization as obs_norm
-
     obs = jax.ShapeDtypeStruct((1, trainer.env.observation_size), np.float32)
     params = jax.eval_shape(trainer.model.init, jax.random.PRNGKey(0), obs)
     return params, obs_norm.init(trainer.env.observation_size)
@@ -74,9 +71,7 @@ def _templates(trainer):
 
 def _from_state_checkpoint(trainer, folder: Path):
     """(params, obs_stats, meta) from a whole-state checkpoint (either format)."""
-    from a4wd_jax import checkpoint as ckpt
-
-    ts, meta = ckpt.load_checkpoint(folder, trainer.state_template())
+    ts, meta = rundir.load_checkpoint(folder, trainer.state_template())
     return ts.params, ts.obs_stats, meta
 
 
@@ -86,26 +81,23 @@ def resolve_checkpoint(run_dir: Path, checkpoint: str) -> tuple[Path, str]:
     Raises:
       FileNotFoundError: nothing to read there (the message lists what was tried).
     """
-    from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
-
+    best, latest = rundir.BEST_POLICY, rundir.LATEST_POLICY
     run_dir = Path(run_dir)
     if checkpoint == "best":
-        if (run_dir / BEST_POLICY).exists():
-            return run_dir / BEST_POLICY, "best"
+        if (run_dir / best).exists():
+            return run_dir / best, "best"
         checkpoint, note = "latest", "latest (no finished evaluation lap, so no best)"
     else:
         note = checkpoint
     folder = run_dir if checkpoint == "latest" else Path(checkpoint)
     if folder.suffix == ".msgpack" and folder.is_file():
         return folder, note
-    from a4wd_jax.checkpoint import CHECKPOINT, LEGACY
-
-    for name in (LATEST_POLICY, CHECKPOINT, LEGACY[0]):
+    for name in (latest, rundir.CHECKPOINT, rundir.LEGACY[0]):
         if (folder / name).exists():
             return folder / name, note
     raise FileNotFoundError(
         f"no policy in {folder}: --checkpoint takes 'best', 'latest', a .msgpack "
-        f"policy or a folder holding {LATEST_POLICY} or {CHECKPOINT}"
+        f"policy or a folder holding {latest} or {rundir.CHECKPOINT}"
     )
 
 
@@ -115,16 +107,13 @@ def restore(run_dir: Path, checkpoint: str = "best"):
     Templates come from ``jax.eval_shape`` (shapes and dtypes only), so no env batch is
     built or staggered.
     """
-    from a4wd_jax import checkpoint as ckpt
-    from a4wd_jax import train
-
     run_dir = Path(run_dir)
     config = load_config(run_dir)
     # One device: evaluation drives a single env, so a run trained on several
     # devices (or with an env count they divide) is evaluated anywhere.
     trainer = train.Trainer(config, devices=jax.devices()[:1])
     path, label = resolve_checkpoint(run_dir, checkpoint)
-    if path.name in (ckpt.CHECKPOINT, ckpt.LEGACY[0]):
+    if path.name in (rundir.CHECKPOINT, rundir.LEGACY[0]):
         params, stats, meta = _from_state_checkpoint(trainer, path.parent)
     else:
         params_t, stats_t = _templates(trainer)
@@ -140,7 +129,7 @@ def evaluate(
 ) -> dict:
     """Drive ``laps`` deterministic laps, write telemetry and summary; return it."""
     run_dir = Path(run_dir)
-    out = Path(out) if out is not None else run_dir / "evaluation"
+    out = Path(out) if out is not None else run_dir / rundir.EVALUATION
     trainer, params, obs_stats, meta, label = restore(run_dir, checkpoint)
     if not isinstance(meta, dict):
         meta = {}
@@ -150,9 +139,9 @@ def evaluate(
     robust = trainer.evaluate_policy(
         params, obs_stats, env_steps=max(int(meta.get("env_steps", 0)), 0)
     )
-    first, evaluation = split_evaluation(robust["summary"])
+    first, evaluation = lap_results.split_evaluation(robust["summary"])
     rows = [
-        _write_lap(
+        lap_results.write_lap(
             out,
             0,
             {"telemetry": robust["telemetry"], "summary": first},
@@ -161,7 +150,7 @@ def evaluate(
     ]
     for i in range(1, laps):
         lap = trainer.evaluate(params, obs_stats, seed=i)
-        rows.append(_write_lap(out, i, lap, trainer.config.car))
+        rows.append(lap_results.write_lap(out, i, lap, trainer.config.car))
     summary = {
         "run_dir": str(run_dir),
         "checkpoint": label,
@@ -172,7 +161,7 @@ def evaluate(
         "laps": rows,
         "evaluation": evaluation,
     }
-    _write_summary(out, summary)
+    lap_results.write_summary(out, summary)
     return summary
 
 
@@ -188,10 +177,6 @@ def evaluate_controller(
 ) -> dict:
     """Drive ``laps`` episodes of a controller of :mod:`a4wd_jax.baselines`, write
     the telemetry and the summary as :func:`evaluate` does; return the summary."""
-    from a4wd_jax import baselines, cars
-    from a4wd_jax.env import make_env
-    from a4wd_jax.train import episode_result
-
     if controller not in CONTROLLERS:
         raise ValueError(
             f"controller must be one of {list(CONTROLLERS)}, got {controller!r}"
@@ -204,32 +189,13 @@ def evaluate_controller(
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i in range(laps):
-        lap = episode_result(env, *jax.device_get(run(jax.random.PRNGKey(i))))
-        rows.append(_write_lap(out, i, lap, car))
+        lap = lap_results.episode_result(
+            env, *jax.device_get(run(jax.random.PRNGKey(i)))
+        )
+        rows.append(lap_results.write_lap(out, i, lap, car))
     summary = {"controller": controller, "car": car, "track": track, "laps": rows}
-    _write_summary(out, summary)
+    lap_results.write_summary(out, summary)
     return summary
-
-
-def _write_lap(out: Path, i: int, lap: dict, car: str) -> dict:
-    """Save lap ``i``'s telemetry; its summary row."""
-    tel = lap["telemetry"]
-    path = out / f"lap_{i}.npz"
-    analysis.save_telemetry(path, tel, car)
-    stats = analysis.lap_summary(tel) if tel["time"].size else {}
-    return {
-        "lap": i,
-        "file": path.name,
-        **lap["summary"],
-        "top_speed": stats.get("top_speed", float("nan")),
-        "peak_combined_g": stats.get("peak_combined_g", float("nan")),
-    }
-
-
-def _write_summary(out: Path, summary: dict) -> None:
-    (out / "summary.json").write_text(
-        json.dumps(analysis.json_safe(summary), indent=2, allow_nan=False)
-    )
 
 
 def _print_laps(summary: dict) -> None:

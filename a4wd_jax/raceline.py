@@ -223,7 +223,7 @@ class RaceLine:
         out["width_right"] = np.maximum(out["width_right"] + alpha, 1e-3)
         out["barrier_left"] = out["barrier_left"] - alpha
         out["barrier_right"] = out["barrier_right"] + alpha
-        return trk._track_from_numpy(out, f"{track.name}-raceline", self.name)
+        return trk.from_arrays(out, f"{track.name}-raceline", self.name)
 
 
 def to_numpy64(track) -> dict:

@@ -8,7 +8,11 @@ A run directory holds
   field, old and new value, from which iteration), so the config never misstates
   what earlier iterations ran with;
 * ``metrics.csv``, ``tb/``, ``evals/`` (the logs), ``checkpoint.msgpack`` and the
-  policy exports (:mod:`a4wd_jax.checkpoint`).
+  policy exports (formats: :mod:`a4wd_jax.checkpoint`), ``evaluation/`` and
+  ``analysis/`` (written by the evaluate and report CLIs).
+
+Every file name is a constant here (`OWNED` is built from them), and so is the
+bookkeeping of the best-lap policy across checkpoints and resumes.
 
 :class:`RunDir` creates it (refusing a non-empty folder unless asked to overwrite a
 previous run), reopens it for ``--resume`` (applying the fields that may change and
@@ -23,6 +27,7 @@ import dataclasses
 import errno
 import fcntl
 import json
+import math
 import os
 import platform
 import shutil
@@ -34,7 +39,9 @@ from pathlib import Path
 
 import jax
 
+from a4wd_jax import checkpoint as ckpt
 from a4wd_jax.config import TrainConfig
+from a4wd_jax.files import json_text, write_atomic, write_json
 
 CONFIG = "config.json"
 RUN = "run.json"
@@ -43,6 +50,13 @@ EVALS = "evals"
 SUMMARY = "evals/summary.jsonl"
 TB = "tb"
 LOCK = "run.lock"  # held (flock) by the process that trains in the folder
+CHECKPOINT = "checkpoint.msgpack"  # the whole training state (a4wd_jax.checkpoint)
+LEGACY = ("checkpoint.npz", "checkpoint.json")  # the first trainer's checkpoint
+LATEST_POLICY = "policy.msgpack"  # the policy of the latest checkpoint
+BEST_POLICY = "best_policy.msgpack"  # the fastest deterministic lap's policy
+BEST_AT_CHECKPOINT = "best_policy.checkpoint.msgpack"  # the best as of that checkpoint
+EVALUATION = "evaluation"  # laps driven by `python -m a4wd_jax.evaluate`
+ANALYSIS = "analysis"  # figures and tables of `python -m a4wd_jax.report`
 # What a run writes at its top level (an --overwrite removes only these).
 OWNED = frozenset(
     {
@@ -52,14 +66,13 @@ OWNED = frozenset(
         METRICS,
         EVALS,
         TB,
-        "evaluation",
-        "analysis",
-        "checkpoint.msgpack",
-        "checkpoint.npz",
-        "checkpoint.json",
-        "policy.msgpack",
-        "best_policy.msgpack",
-        "best_policy.checkpoint.msgpack",
+        EVALUATION,
+        ANALYSIS,
+        CHECKPOINT,
+        *LEGACY,
+        LATEST_POLICY,
+        BEST_POLICY,
+        BEST_AT_CHECKPOINT,
     }
 )
 # Fields a resumed run may change: they steer the host loop, not the computation.
@@ -76,18 +89,6 @@ PACKAGES = ("a4wd_jax", "jax", "jaxlib", "flax", "optax", "brax", "numpy")
 
 class RunDirError(ValueError):
     """The folder cannot hold (or continue) this run; the message says why."""
-
-
-def _json(data) -> str:
-    from a4wd_jax.analysis import json_safe
-
-    return json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n"
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    from a4wd_jax.checkpoint import _write_atomic
-
-    _write_atomic(path, text.encode())
 
 
 def is_owned(name: str) -> bool:
@@ -262,7 +263,7 @@ class RunDir:
             raise RunDirError(f"{self.path} is a file, not a run directory")
         # Everything that could fail is done before the folder is touched.
         config_text = config.to_json()
-        run_text = _json({"created": provenance(command), "history": []})
+        run_text = json_text({"created": provenance(command), "history": []})
         present = sorted(p.name for p in self.path.iterdir()) if self.exists() else []
         present = [name for name in present if name != LOCK]  # ours, if held
         if present and not overwrite:
@@ -291,8 +292,8 @@ class RunDir:
                 else:
                     target.unlink()
             (self.path / EVALS).mkdir(parents=True, exist_ok=True)
-            _write_text_atomic(self / CONFIG, config_text)
-            _write_text_atomic(self / RUN, run_text)
+            write_atomic(self / CONFIG, config_text.encode())
+            write_atomic(self / RUN, run_text.encode())
         _sync("a4wd_jax.rundir.create.written")
         return self
 
@@ -300,9 +301,7 @@ class RunDir:
         return self.path.is_dir()
 
     def has_checkpoint(self) -> bool:
-        from a4wd_jax import checkpoint as ckpt
-
-        return any((self.path / n).exists() for n in (ckpt.CHECKPOINT, ckpt.LEGACY[0]))
+        return has_checkpoint(self.path)
 
     # ---------------------------------------------------------------- resuming
 
@@ -352,8 +351,8 @@ class RunDir:
             # applied and unrecorded, and the next resume records it (against the
             # last entry's config).
             if changes or new != self.config():
-                _write_text_atomic(self / CONFIG, new.to_json())
-            _write_text_atomic(self / RUN, _json(record))
+                write_atomic(self / CONFIG, new.to_json().encode())
+            write_json(self / RUN, record)
         return changes
 
     def record(self) -> dict:
@@ -394,7 +393,7 @@ class RunDir:
                         kept.append(line)
                 except (ValueError, KeyError):  # a line a crash cut short
                     continue
-            _write_text_atomic(summary, "".join(f"{line}\n" for line in kept))
+            write_atomic(summary, "".join(f"{line}\n" for line in kept).encode())
         for lap in (self / EVALS).glob("step_*.npz"):
             digits = lap.stem[len("step_") :]
             if digits.isdigit() and int(digits) > env_steps:
@@ -426,3 +425,106 @@ def _tuples(config: dict) -> dict:
 def _complete(row: dict) -> bool:
     """A CSV row that was written whole (a crash can cut the last line short)."""
     return None not in row.values() and str(row.get("iteration", "")).isdigit()
+
+
+# --------------------------------------------------------------------------------
+# The checkpoint and the policy exports of a run directory (formats: checkpoint)
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint (either format) to resume from."""
+    return any((Path(run_dir) / n).exists() for n in (CHECKPOINT, LEGACY[0]))
+
+
+def save_checkpoint(run_dir: Path, ts, meta: dict) -> Path:
+    """Write ``run_dir``'s checkpoint (atomically); a converted run keeps one, the new
+    one. Returns its path."""
+    path = ckpt.save_checkpoint(Path(run_dir) / CHECKPOINT, ts, meta)
+    if jax.process_index() == 0:
+        for name in LEGACY:
+            (Path(run_dir) / name).unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(run_dir: Path, template) -> tuple:
+    """(state, metadata) of ``run_dir``'s checkpoint (`checkpoint.load_checkpoint`;
+    a first-trainer run's by `checkpoint.load_legacy_checkpoint`).
+
+    Raises:
+      CheckpointError: no checkpoint (the message says how to start again), or one
+        that `checkpoint.load_checkpoint` refuses.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / CHECKPOINT
+    if not path.exists() and (run_dir / LEGACY[0]).exists():
+        return ckpt.load_legacy_checkpoint(
+            run_dir / LEGACY[0], run_dir / LEGACY[1], template
+        )
+    if not path.exists():
+        raise ckpt.CheckpointError(
+            f"no checkpoint in {run_dir} (expected {CHECKPOINT}; a run stopped before "
+            "its first checkpoint cannot be resumed: start it again with --overwrite)"
+        )
+    return ckpt.load_checkpoint(path, template)
+
+
+def checkpoint_meta(run_dir: Path) -> dict | None:
+    """The metadata of ``run_dir``'s checkpoint (either format); None if it has none."""
+    run_dir = Path(run_dir)
+    if (run_dir / CHECKPOINT).exists():
+        return ckpt.read_checkpoint(run_dir / CHECKPOINT)[1]
+    if (run_dir / LEGACY[1]).exists():
+        return ckpt.read_legacy_meta(run_dir / LEGACY[1])
+    return None
+
+
+def keep_best_with_checkpoint(run_dir: Path) -> None:
+    """Copy the best-lap policy as it stands at a checkpoint (atomically)."""
+    best = Path(run_dir) / BEST_POLICY
+    if best.exists() and jax.process_index() == 0:
+        write_atomic(Path(run_dir) / BEST_AT_CHECKPOINT, best.read_bytes())
+
+
+def check_best_files(run_dir: Path) -> None:
+    """CheckpointError if a best-lap policy file of ``run_dir`` is unreadable."""
+    for name in (BEST_POLICY, BEST_AT_CHECKPOINT):
+        if (Path(run_dir) / name).exists():
+            meta = ckpt.policy_meta(Path(run_dir) / name)
+            if not isinstance(meta.get("env_steps"), int):
+                raise ckpt.CheckpointError(f"{run_dir / name}: no env_steps record")
+
+
+def best_for_resume(run_dir: Path, env_steps: int) -> float:
+    """Make the best-lap policy belong to the resumed run's past; return its lap [s].
+
+    An evaluation after the last checkpoint may have written a best-lap policy that the
+    resumed run will recompute (bit for bit on the same machine and software, but not
+    necessarily elsewhere): such a file is replaced by the best as of the checkpoint,
+    or removed if there was none then.
+    """
+    run_dir = Path(run_dir)
+    best = run_dir / BEST_POLICY
+    if jax.process_index() != 0:
+        return best_lap(run_dir)
+    if best.exists() and ckpt.policy_meta(best)["env_steps"] > env_steps:
+        kept = run_dir / BEST_AT_CHECKPOINT
+        if kept.exists() and ckpt.policy_meta(kept)["env_steps"] <= env_steps:
+            os.replace(kept, best)
+        else:
+            best.unlink()
+    # The copy now matches the checkpoint (a crash may have kept it from being
+    # refreshed when the checkpoint landed).
+    keep_best_with_checkpoint(run_dir)
+    return best_lap(run_dir)
+
+
+def best_lap(run_dir: Path) -> float:
+    """[s] the lap of ``run_dir``'s best policy (inf if there is none): its
+    evaluation's median lap (``lap_time_median``), or the single lap of a run
+    evaluated before evaluations drove several."""
+    path = Path(run_dir) / BEST_POLICY
+    if not path.exists():
+        return math.inf
+    meta = ckpt.policy_meta(path)
+    lap = meta.get("lap_time_median", meta.get("lap_time"))
+    return math.inf if lap is None else float(lap)

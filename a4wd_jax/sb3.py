@@ -29,6 +29,8 @@ import numpy as np
 
 from a4wd_jax import track as trk
 from a4wd_jax.config import TrainConfig
+from a4wd_jax.gym import RacingVectorEnv
+from a4wd_jax.ppo import learning_rate
 
 
 def step_infos(
@@ -62,9 +64,7 @@ def step_infos(
 
 @functools.cache
 def _vec_env_class():
-    from stable_baselines3.common.vec_env import VecEnv
-
-    from a4wd_jax.gym import RacingVectorEnv
+    from stable_baselines3.common.vec_env import VecEnv  # optional: extra 'bench'
 
     class RacingSB3VecEnv(VecEnv):
         """``num_envs`` racing envs in one compiled call, SB3's ``VecEnv`` API."""
@@ -253,8 +253,6 @@ def ppo_kwargs(config: TrainConfig) -> dict[str, Any]:
 def _ppo_class():
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import update_learning_rate
-
-    from a4wd_jax.ppo import learning_rate
 
     class ConfigPPO(PPO):
         """SB3's PPO whose learning rate is our trainer's (`a4wd_jax.ppo.

@@ -32,7 +32,6 @@ import csv
 import dataclasses
 import json
 import math
-import os
 import signal
 import sys
 import time
@@ -44,13 +43,15 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from a4wd_jax import analysis, ppo, rundir, wrappers, xla_cache
+from a4wd_jax import analysis, lap_results, ppo, rundir, wrappers, xla_cache
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import distributions as dist
 from a4wd_jax import env as env_mod
 from a4wd_jax import normalization as obs_norm
+from a4wd_jax import track as trk
 from a4wd_jax.cars import KINDS as CAR_KINDS
 from a4wd_jax.config import PRESETS, TrainConfig, preset
+from a4wd_jax.files import json_text
 from a4wd_jax.networks import ActorCritic
 
 
@@ -286,8 +287,8 @@ class Trainer:
         cap = ppo.std_cap(jnp.asarray(env_steps, jnp.float32), self.config)
         out = self._eval_policy(params, obs_stats, cap, jax.random.PRNGKey(seed))
         telemetry, metrics, alive, std, saturated = jax.device_get(out)
-        laps = [
-            episode_result(
+        driven = [
+            lap_results.episode_result(
                 self.env,
                 {k: v[i] for k, v in telemetry.items()},
                 {k: v[i] for k, v in metrics.items()},
@@ -296,19 +297,19 @@ class Trainer:
             )
             for i in range(alive.shape[0])
         ]
-        summary = evaluation_summary(
-            [lap["summary"] for lap in laps],
+        summary = lap_results.evaluation_summary(
+            [lap["summary"] for lap in driven],
             self.config.eval_laps,
             self.eval_offsets(),
             std[0][alive[0]],
             saturated[self.config.eval_laps :][alive[self.config.eval_laps :]],
             self.env.action_names,
         )
-        return {"telemetry": laps[0]["telemetry"], "summary": summary}
+        return {"telemetry": driven[0]["telemetry"], "summary": summary}
 
     def turns(self):
         """The track's turns for lap analysis (brondehach's table, else detected)."""
-        return track_turns(self.env.track)
+        return lap_results.track_turns(self.env.track)
 
     def evaluate(self, params, obs_stats, seed: int = 0) -> dict:
         """Drive one deterministic lap; returns the telemetry and a summary.
@@ -319,112 +320,7 @@ class Trainer:
         episode = jax.device_get(
             self._eval(params, obs_stats, jax.random.PRNGKey(seed))
         )
-        return episode_result(self.env, *episode)
-
-
-def track_turns(track) -> tuple:
-    """(turns, length) of a track for lap analysis (brondehach's table, else
-    detected from the curvature)."""
-    from a4wd_jax import track as trk
-
-    a = trk.to_numpy(track)
-    length = float(a["length"])
-    return analysis.turns_for(track.name, a["curvature"], length), length
-
-
-def episode_result(env, telemetry, metrics, alive, usage: bool = True) -> dict:
-    """Telemetry (the steps that count, numpy) and summary of one episode of ``env``
-    (:func:`a4wd_jax.wrappers.run_episode`'s output): finished, lap time, distance,
-    steps, termination reason, and (``usage``) the wheel-usage figures of
-    :func:`a4wd_jax.analysis.wheel_usage_row`."""
-    keep = np.asarray(alive, bool)
-    telemetry = {k: np.asarray(v)[keep] for k, v in telemetry.items()}
-    metrics = {k: np.asarray(v)[keep] for k, v in metrics.items()}
-    lap = telemetry["lap_time"][-1] if keep.any() else float("nan")
-    reasons = [k for k, v in metrics.items() if k.startswith("term_") and v[-1] > 0]
-    summary = {
-        "finished": bool(np.isfinite(lap)),
-        "lap_time": float(lap),
-        "distance": float(telemetry["episode_distance"][-1]) if keep.any() else 0.0,
-        "steps": int(keep.sum()),
-        "reason": reasons[0] if reasons else "time_limit",
-    }
-    if keep.any() and usage:
-        turns, length = track_turns(env.track)
-        labels = analysis.label_phases(telemetry, turns, length)
-        wheel_y = np.asarray(env.params.wheel_y)
-        usage = analysis.wheel_usage(telemetry, labels, wheel_y)
-        summary.update(analysis.wheel_usage_row(usage))
-    return {"telemetry": telemetry, "summary": summary}
-
-
-def median_lap(laps: list[dict]) -> float:
-    """[s] the median lap time of ``laps`` (summaries), an unfinished lap counting as
-    infinitely slow: finite only when more than half finished (inf for none)."""
-    times = sorted(x["lap_time"] if x["finished"] else math.inf for x in laps)
-    if not times:
-        return math.inf
-    n = len(times)
-    mid = times[(n - 1) // 2 : n // 2 + 1]
-    return float(sum(mid) / len(mid)) if all(map(math.isfinite, mid)) else math.inf
-
-
-def evaluation_summary(laps, n_det, offsets, std, saturated, names) -> dict:
-    """The summary of one evaluation: the unperturbed lap's own fields, and
-
-    * ``laps``: every deterministic lap (offset [m], finished, lap time, distance,
-      reason); ``lap_time_median`` (:func:`median_lap`: what "best" ranks),
-      ``finish_rate`` and ``lap_spread`` (slowest minus fastest finished lap);
-    * ``sampled_laps``, ``lap_time_sampled`` (their median), ``sampled_finish_rate``
-      and ``sampled_gap`` (``lap_time_sampled / lap_time_median - 1``);
-    * ``eval_std_<name>``: the policy's spread per action component, averaged over
-      the unperturbed lap's steps; ``eval_saturated_<name>``: the share of the
-      sampled laps' env actions with ``|a| > 0.99``.
-
-    Args:
-      laps: :func:`episode_result` summaries, the ``n_det`` deterministic laps
-        first. offsets: their start offsets. std: ``[T, A]`` of the unperturbed
-        lap. saturated: ``[N, A]`` booleans of the sampled laps' steps.
-      names: the action's component names.
-    """
-    det, smp = laps[:n_det], laps[n_det:]
-    keys = ("finished", "lap_time", "distance", "reason")
-    summary = dict(det[0])
-    summary["laps"] = [
-        {"offset": float(o), **{k: lap[k] for k in keys}}
-        for o, lap in zip(offsets, det, strict=True)
-    ]
-    summary["sampled_laps"] = [{k: lap[k] for k in keys} for lap in smp]
-    finished = [lap["lap_time"] for lap in det if lap["finished"]]
-    summary["lap_time_median"] = median_lap(det)
-    summary["finish_rate"] = len(finished) / len(det)
-    summary["lap_spread"] = max(finished) - min(finished) if finished else math.nan
-    summary["lap_time_sampled"] = median_lap(smp) if smp else math.nan
-    summary["sampled_finish_rate"] = (
-        sum(lap["finished"] for lap in smp) / len(smp) if smp else math.nan
-    )
-    gap = summary["lap_time_sampled"] / summary["lap_time_median"] - 1.0
-    summary["sampled_gap"] = gap if math.isfinite(gap) else math.nan
-    std = np.asarray(std).reshape(-1, len(names))
-    sat = np.asarray(saturated).reshape(-1, len(names))
-    for j, name in enumerate(names):
-        summary[f"eval_std_{name}"] = float(std[:, j].mean()) if len(std) else math.nan
-        summary[f"eval_saturated_{name}"] = (
-            float(sat[:, j].mean()) if len(sat) else math.nan
-        )
-    return summary
-
-
-def split_evaluation(summary: dict) -> tuple[dict, dict]:
-    """An :func:`evaluation_summary` as (the unperturbed lap's own fields, the
-    figures over every lap: ``laps``, medians, rates, spreads, ``eval_*``)."""
-    own = {"laps", "sampled_laps", "lap_spread", "finish_rate", "sampled_gap"}
-    over = {k for k in summary if k in own or k.startswith(("lap_time_", "eval_"))}
-    over |= {"sampled_finish_rate"} & summary.keys()
-    return (
-        {k: v for k, v in summary.items() if k not in over},
-        {k: v for k, v in summary.items() if k in over},
-    )
+        return lap_results.episode_result(self.env, *episode)
 
 
 EVALUATION_KEYS = (
@@ -438,71 +334,12 @@ EVALUATION_KEYS = (
 )  # the evaluation columns of a metrics row (with eval_std_*, eval_saturated_*)
 
 
-# ------------------------------------------------------------------------------------
-# Checkpoints (formats: a4wd_jax.checkpoint)
-
-BEST_POLICY = "best_policy.msgpack"  # the fastest deterministic lap's policy
-LATEST_POLICY = "policy.msgpack"  # the policy of the latest checkpoint
-BEST_AT_CHECKPOINT = "best_policy.checkpoint.msgpack"  # the best as of that checkpoint
-
-
-def keep_best_with_checkpoint(run_dir: Path) -> None:
-    """Copy the best-lap policy as it stands at a checkpoint (atomically)."""
-    best = run_dir / BEST_POLICY
-    if best.exists() and jax.process_index() == 0:
-        ckpt._write_atomic(run_dir / BEST_AT_CHECKPOINT, best.read_bytes())
-
-
-def check_best_files(run_dir: Path) -> None:
-    """CheckpointError if a best-lap policy file of ``run_dir`` is unreadable."""
-    for name in (BEST_POLICY, BEST_AT_CHECKPOINT):
-        if (run_dir / name).exists():
-            meta = ckpt.policy_meta(run_dir / name)
-            if not isinstance(meta.get("env_steps"), int):
-                raise ckpt.CheckpointError(f"{run_dir / name}: no env_steps record")
-
-
-def best_for_resume(run_dir: Path, env_steps: int) -> float:
-    """Make the best-lap policy belong to the resumed run's past; return its lap [s].
-
-    An evaluation after the last checkpoint may have written a best-lap policy that the
-    resumed run will recompute (bit for bit on the same machine and software, but not
-    necessarily elsewhere): such a file is replaced by the best as of the checkpoint,
-    or removed if there was none then.
-    """
-    best = run_dir / BEST_POLICY
-    if jax.process_index() != 0:
-        return best_lap(run_dir)
-    if best.exists() and ckpt.policy_meta(best)["env_steps"] > env_steps:
-        kept = run_dir / BEST_AT_CHECKPOINT
-        if kept.exists() and ckpt.policy_meta(kept)["env_steps"] <= env_steps:
-            os.replace(kept, best)
-        else:
-            best.unlink()
-    # The copy now matches the checkpoint (a crash may have kept it from being
-    # refreshed when the checkpoint landed).
-    keep_best_with_checkpoint(run_dir)
-    return best_lap(run_dir)
-
-
 def no_evaluation(names=()) -> dict:
     """The evaluation columns of a metrics row before the first evaluation
     (``names``: the action's components, for the per-component columns)."""
     per = [f"eval_{what}_{n}" for what in ("std", "saturated") for n in names]
     keys = (*EVALUATION_KEYS, *per, *analysis.WHEEL_USAGE_KEYS)
     return dict.fromkeys(keys, float("nan"))
-
-
-def best_lap(run_dir: Path) -> float:
-    """[s] the lap of ``run_dir``'s best policy (inf if there is none): its
-    evaluation's median lap (``lap_time_median``), or the single lap of a run
-    evaluated before evaluations drove several."""
-    path = run_dir / BEST_POLICY
-    if not path.exists():
-        return math.inf
-    meta = ckpt.policy_meta(path)
-    lap = meta.get("lap_time_median", meta.get("lap_time"))
-    return math.inf if lap is None else float(lap)
 
 
 # ------------------------------------------------------------------------------------
@@ -579,7 +416,7 @@ def _row(it_metrics: dict, i: int, iteration: int, env_steps: int, names) -> dic
             m.update({f"{k}_{n}": float(x) for n, x in zip(names, v, strict=True)})
         else:
             m[k] = float(v)
-    laps = m.pop("laps")
+    n_laps = m.pop("laps")
     lap_sum = m.pop("lap_time_sum")
     episodes = m.pop("episodes")
     ret = m.pop("episode_return")
@@ -589,9 +426,9 @@ def _row(it_metrics: dict, i: int, iteration: int, env_steps: int, names) -> dic
         "env_steps": env_steps,
         "episodes": episodes,
         "episode_return_mean": ret / episodes if episodes else float("nan"),
-        "laps_explored": laps,
-        "lap_time_explored": lap_sum / laps if laps else float("nan"),
-        "lap_time_explored_best": best if laps else float("nan"),
+        "laps_explored": n_laps,
+        "lap_time_explored": lap_sum / n_laps if n_laps else float("nan"),
+        "lap_time_explored_best": best if n_laps else float("nan"),
         **m,
     }
 
@@ -621,7 +458,7 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
     if math.isfinite(s["lap_time_median"]) and s["lap_time_median"] < best["lap_time"]:
         best["lap_time"] = s["lap_time_median"]
         ckpt.export_policy(
-            run_dir / BEST_POLICY,
+            run_dir / rundir.BEST_POLICY,
             ts.params,
             ts.obs_stats,
             trainer.config,
@@ -633,8 +470,8 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
             lap["telemetry"],
             trainer.config.car,
         )
-        with open(run_dir / "evals" / "summary.jsonl", "a") as f:
-            line = json.dumps(analysis.json_safe(record), allow_nan=False)
+        with open(run_dir / rundir.SUMMARY, "a") as f:
+            line = json_text(record, indent=None).rstrip()
             f.write(line + "\n")
     out = no_evaluation(trainer.env.action_names)
     out.update({k: s[k] for k in out if k in s})
@@ -660,7 +497,7 @@ def restore(trainer: Trainer, run: rundir.RunDir, command=None):
       checkpoint, the env steps of that evaluation or None, the best lap [s]).
     """
     config = trainer.config
-    ts, meta = ckpt.load_checkpoint(run.path, trainer.state_template())
+    ts, meta = rundir.load_checkpoint(run.path, trainer.state_template())
     iteration, steps = int(ts.iteration), int(ts.env_steps)
     if meta.get("iteration") != iteration or meta.get("env_steps") != steps:
         raise ckpt.CheckpointError(
@@ -668,7 +505,7 @@ def restore(trainer: Trainer, run: rundir.RunDir, command=None):
             f"does not belong to its state (iteration {iteration})"
         )
     rundir.check_resumable(run.config(), config)
-    check_best_files(run.path)
+    rundir.check_best_files(run.path)
     run.record_resume(config, iteration, steps, command)
     run.trim(iteration, steps)
     exploited = no_evaluation(trainer.env.action_names)
@@ -678,8 +515,10 @@ def restore(trainer: Trainer, run: rundir.RunDir, command=None):
     exploited.update(
         {k: math.nan if v is None else v for k, v in saved.items() if k in exploited}
     )
-    ckpt.export_policy(run / LATEST_POLICY, ts.params, ts.obs_stats, config, meta)
-    return ts, exploited, eval_steps, best_for_resume(run.path, steps)
+    ckpt.export_policy(
+        run / rundir.LATEST_POLICY, ts.params, ts.obs_stats, config, meta
+    )
+    return ts, exploited, eval_steps, rundir.best_for_resume(run.path, steps)
 
 
 def train(
@@ -748,7 +587,7 @@ def _train(config, run, resume, progress, stop, trainer, command, overwrite):
             raise rundir.RunDirError("--overwrite cannot be used with --resume")
         ts, exploited, eval_steps, best_time = restore(trainer, run, command)
         log = MetricsLog(run.path, keep_steps=int(ts.env_steps))
-        last_good = run / ckpt.CHECKPOINT
+        last_good = run / rundir.CHECKPOINT
         best = {"lap_time": best_time}
     else:
         run.create(config, command, overwrite)
@@ -765,11 +604,11 @@ def _train(config, run, resume, progress, stop, trainer, command, overwrite):
             "env_steps": int(state.env_steps),
             "last_evaluation": {"env_steps": eval_steps, **exploited},
         }
-        path = ckpt.save_checkpoint(run_dir, state, meta)
+        path = rundir.save_checkpoint(run_dir, state, meta)
         ckpt.export_policy(
-            run_dir / LATEST_POLICY, state.params, state.obs_stats, config, meta
+            run_dir / rundir.LATEST_POLICY, state.params, state.obs_stats, config, meta
         )
-        keep_best_with_checkpoint(run_dir)
+        rundir.keep_best_with_checkpoint(run_dir)
         return path
 
     interrupted = {"flag": False}
@@ -946,9 +785,7 @@ def _overrides(args) -> dict:
 
 def _track_argument(track: str) -> str:
     """A track path made absolute (so resume and evaluate work from anywhere)."""
-    from a4wd_jax.track import SHIPPED
-
-    if track in SHIPPED:
+    if track in trk.SHIPPED:
         return track
     return str(Path(track).expanduser().resolve())
 
@@ -1000,8 +837,6 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     command = [sys.argv[0], *(sys.argv[1:] if argv is None else argv)]
     xla_cache.enable()
-    from a4wd_jax.track import TrackError
-
     run = None
     try:
         if args.distributed:
@@ -1021,7 +856,7 @@ def main(argv: list[str] | None = None) -> int:
                 command=command,
                 overwrite=args.overwrite,
             )
-        except TrackError as e:
+        except trk.TrackError as e:
             raise ValueError(str(e)) from None
     except (ValueError, TypeError, KeyError, OSError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)

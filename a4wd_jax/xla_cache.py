@@ -1,6 +1,6 @@
 """The persistent XLA compilation cache of the command lines (its one owner).
 
-`python -m a4wd_jax.train`, `evaluate`, `analyze` and `experiments/study.py` call
+`python -m a4wd_jax.train`, `evaluate`, `report` and `experiments/study.py` call
 :func:`enable` first, so a program compiled once (a trainer's iteration, an
 evaluation lap) is read from disk by every later process that builds the same
 computation: on this repository's 2-core machine a second `evaluate` of a run takes

@@ -96,7 +96,7 @@ def gap_along(trainer, params, stats, telemetry_obs) -> dict:
 
 def report(run: Path, checkpoint: str, samples: int) -> None:
     from a4wd_jax.evaluate import restore
-    from a4wd_jax.train import episode_result
+    from a4wd_jax.lap_results import episode_result
 
     trainer, params, stats, meta, label = restore(run, checkpoint)
     env = trainer.env

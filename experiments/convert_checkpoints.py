@@ -41,7 +41,9 @@ from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import normalization as obs_norm
 from a4wd_jax.config import TrainConfig
 from a4wd_jax.evaluate import _templates
-from a4wd_jax.train import LATEST_POLICY, Trainer
+from a4wd_jax.files import write_atomic
+from a4wd_jax.rundir import LATEST_POLICY
+from a4wd_jax.train import Trainer
 
 
 def convert(run_dir: Path) -> Path:
@@ -91,7 +93,7 @@ def upgrade(run_dir: Path) -> Path:
     record.setdefault("car", config.car)
     stats = record["obs_stats"]
     stats["count"] = np.asarray(stats["count"]).astype(np.int32)
-    ckpt._write_atomic(path, serialization.msgpack_serialize(record))
+    write_atomic(path, serialization.msgpack_serialize(record))
     return path
 
 

@@ -2,7 +2,7 @@
 
     python experiments/envelope_figure.py     # docs/envelopes.png + the numbers
 
-Trims each car's envelope from its own model (a4wd_jax.references; cached under
+Trims each car's envelope from its own model (a4wd_jax.envelopes; cached under
 $A4WD_CACHE or ~/.cache/a4wd_jax by the car's parameters), ships the tables with the
 package (a4wd_jax/data/envelope-CAR-HASH.npz, read before the cache; at the tyre skid
 factors 0 and 0.3, the campaign's two, SPEC §3), plots the g-g
@@ -20,7 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from a4wd_jax import cars, raceline, references, track  # noqa: E402
+from a4wd_jax import cars, envelopes, qss, raceline, track  # noqa: E402
 
 G = 9.80665
 CARS = {"active": "C0", "fixed_split": "C2", "passive": "C1"}
@@ -36,12 +36,12 @@ def ship(name: str, skid_factors=SKID_FACTORS) -> dict:
     for skid in skid_factors:
         params = cars.make(name, skid_factor=skid)
         t0 = time.time()
-        envs[skid] = references.envelope(name, params=params)
+        envs[skid] = envelopes.envelope(name, params=params)
         print(f"{name} (skid factor {skid}): envelope in {time.time() - t0:.0f} s")
-        shipped = references.shipped_path(name, params)
-        references.save_envelope(envs[skid], shipped)
+        shipped = envelopes.shipped_path(name, params)
+        envelopes.save_envelope(envs[skid], shipped)
         files.add(shipped)
-    for old in references.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
+    for old in envelopes.SHIPPED_DIR.glob(f"envelope-{name}-*.npz"):
         if old not in files:
             old.unlink()
     return envs
@@ -70,7 +70,7 @@ def main():
     axes[0].set_ylabel("a_x [g]")
     axes[0].legend(loc="lower left", fontsize=8)
     fig.suptitle(
-        "g-g-v envelopes trimmed from each car's own model (a4wd_jax.references)"
+        "g-g-v envelopes trimmed from each car's own model (a4wd_jax.envelopes)"
     )
     fig.tight_layout()
     out = pathlib.Path(__file__).resolve().parents[1] / "docs" / "envelopes.png"
@@ -83,9 +83,9 @@ def main():
         print(
             f"{name}: a_y,max(30 m/s) = {env.lateral_limit(30.0):.2f} m/s^2 "
             f"({env.lateral_limit(30.0) / G:.2f} g), top speed "
-            f"{references.top_speed(name) * 3.6:.1f} km/h"
+            f"{envelopes.top_speed(name) * 3.6:.1f} km/h"
         )
-        laps = references.qss_lap(name, line, env=env)
+        laps = qss.qss_lap(name, line, env=env)
         st, fl = laps["standing"], laps["flying"]
         print(
             f"{name}: QSS standing start {st['lap_time']:.2f} s over "

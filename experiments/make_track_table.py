@@ -10,7 +10,7 @@ import math
 import sys
 from pathlib import Path
 
-from a4wd_jax import track
+from a4wd_jax import track, track_torcs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -21,12 +21,12 @@ def main(argv: list[str]) -> None:
         if len(argv) > 1
         else REPO.parent / "shared/data/torcs/brondehach.xml"
     )
-    build = track.read_torcs(src)
-    trk = track.load_torcs(src, spacing=1.0)
+    build = track_torcs.read_torcs(src)
+    trk = track_torcs.load_torcs(src, spacing=1.0)
     meta = {
         "name": "brondehach",
         "description": "TORCS's Brands Hatch (Grand Prix layout), planar centre line "
-        "sampled every length/N m, built by a4wd_jax.track.read_torcs",
+        "sampled every length/N m, built by a4wd_jax.track_torcs.read_torcs",
         "source": "torcs-data 1.3.7 (Debian 1.3.7+dfsg-5), tracks/road/brondehach/"
         "brondehach.xml and data/tracks/surfaces.xml",
         "authors": "A. Sumner, Milestone, Eckhard M. Jaeger (track); C. Alexopoulos "

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from a4wd_jax import analysis, cars, evaluate, raceline, references, track
+from a4wd_jax import analysis, cars, envelopes, evaluate, qss, raceline, track
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "experiments" / "results" / "classical"
@@ -30,19 +30,19 @@ CARS = ("active", "fixed_split", "passive")
 
 
 def car_row(car: str, line) -> dict:
-    laps = references.qss_lap(car, line)
+    laps = qss.qss_lap(car, line)
     summary = evaluate.evaluate_controller(car, out=OUT / car)
     lap = summary["laps"][0]
     tel, _ = analysis.load_telemetry(OUT / car / lap["file"])
-    check = references.lap_outside_envelope(references.envelope(car), tel)
-    qss = laps["standing"]["lap_time"]
+    check = qss.lap_outside_envelope(envelopes.envelope(car), tel)
+    qss_time = laps["standing"]["lap_time"]
     return {
         "car": car,
-        "qss_standing": qss,
+        "qss_standing": qss_time,
         "qss_flying": laps["flying"]["lap_time"],
         "qss_top": float(np.max(laps["standing"]["v"])),
         "lap": lap,
-        "ratio": lap["lap_time"] / qss if lap["finished"] else float("nan"),
+        "ratio": lap["lap_time"] / qss_time if lap["finished"] else float("nan"),
         "check": check,
     }
 

@@ -177,7 +177,7 @@ def restore(run: Run) -> bool:
 
 
 def steps_done(run_dir: Path) -> int:
-    from a4wd_jax.checkpoint import checkpoint_meta
+    from a4wd_jax.rundir import checkpoint_meta
 
     meta = checkpoint_meta(run_dir) if run_dir.is_dir() else None
     return 0 if meta is None else int(meta["env_steps"])
@@ -493,7 +493,7 @@ def reference_laps(cars) -> dict:
 
 
 FIGURE = REPO / "docs" / "results" / "campaign_learning_curves.png"
-LAP_FIGURES = REPO / "docs" / "results" / "campaign"  # `analyze` of the median laps
+LAP_FIGURES = REPO / "docs" / "results" / "campaign"  # `report` of the median laps
 
 
 def _sha256(path: Path) -> str:
@@ -508,6 +508,7 @@ EVAL_CODE = (
     "dynamics.py",
     "env.py",
     "evaluate.py",
+    "lap_results.py",
     "lidar.py",
     "networks.py",
     "normalization.py",
@@ -536,8 +537,8 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     read from there while :func:`eval_key` (policy, config and the evaluation's code)
     is unchanged; None when the run has no such policy.
     """
-    from a4wd_jax import analysis as an
-    from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
+    from a4wd_jax.files import json_safe
+    from a4wd_jax.rundir import BEST_POLICY, LATEST_POLICY
 
     policy = export_dir / (BEST_POLICY if which == "best" else LATEST_POLICY)
     if not policy.exists():
@@ -557,7 +558,7 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     if where.is_relative_to(REPO):  # committed summaries name no machine's paths
         where = where.relative_to(REPO)
     summary.update(run_dir=str(where), eval_key=key)
-    summary = an.json_safe(summary)
+    summary = json_safe(summary)
     (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     shutil.rmtree(out, ignore_errors=True)
     tmp.replace(out)
@@ -1111,9 +1112,9 @@ def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
 
 
 def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
-    """`a4wd_jax.analyze`'s figures of every car's median-seed best lap, overlaid
+    """`a4wd_jax.report`'s figures of every car's median-seed best lap, overlaid
     (active first); the lines of RESULTS.md that show them."""
-    from a4wd_jax.analyze import analyze
+    from a4wd_jax.report import write_report
 
     picks = median_seed_laps(ev)
     if not picks:
@@ -1121,13 +1122,13 @@ def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
     labels = [f"PPO {car} s{seed}" for car, (seed, _) in picks.items()]
     specs = [os.path.relpath(p, REPO) for _, p in picks.values()]
     with contextlib.chdir(REPO):  # analysis.json names the laps relative to the repo
-        report = analyze(specs, out=os.path.relpath(out, REPO), labels=labels)
+        report = write_report(specs, out=os.path.relpath(out, REPO), labels=labels)
     rel = os.path.relpath(out, REPO / "experiments")
     figures = report["figures"]
     names = [k for k in figures if k in ("gg", "phases") or k.startswith("lap_")]
     lines = [
         "Each car's median-seed best lap (" + ", ".join(labels) + "), by "
-        "`python -m a4wd_jax.analyze` (all figures and `analysis.json` in "
+        "`python -m a4wd_jax.report` (all figures and `analysis.json` in "
         f"`{os.path.relpath(out, REPO)}/`):",
         "",
     ]
@@ -1188,7 +1189,7 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         *targets_lines(ev),
     ]
     if figure is not None:
-        from a4wd_jax.analyze import fig_seed_curves
+        from a4wd_jax.report import fig_seed_curves
 
         bands = seed_bands({c: [r["dir"] for r in rs] for c, rs in ev.by_car.items()})
         fig_seed_curves(bands, figure, reference_laps(list(ev.by_car)))

@@ -7,6 +7,7 @@ import pytest
 
 from a4wd_jax import analysis as an
 from a4wd_jax import track as trk
+from a4wd_jax.files import json_safe
 
 G = an.G
 
@@ -195,7 +196,7 @@ def test_phase_gain_and_json_safe():
     assert gain["braking"]["mean"] == pytest.approx(25.0)
     assert gain["braking"]["p90"] == pytest.approx(0.0)
     assert gain["exit"]["mean"] is None
-    assert an.json_safe({"x": np.float32(np.nan), "y": np.arange(2)}) == {
+    assert json_safe({"x": np.float32(np.nan), "y": np.arange(2)}) == {
         "x": None,
         "y": [0, 1],
     }

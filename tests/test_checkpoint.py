@@ -15,7 +15,7 @@ import pytest
 
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import config as cfg
-from a4wd_jax import evaluate, train
+from a4wd_jax import evaluate, lap_results, rundir, train
 from a4wd_jax import normalization as norm
 from a4wd_jax.networks import ActorCritic
 
@@ -114,7 +114,7 @@ def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
             }
             for t in next(evaluations)
         ]
-        summary = train.evaluation_summary(
+        summary = lap_results.evaluation_summary(
             laps,
             3,
             trainer.eval_offsets(),
@@ -136,10 +136,10 @@ def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
             iteration=jnp.asarray(i + 1),
         )
         row = train.evaluation_step(trainer, ts, tmp_path, best)
-        seen.append(train.best_lap(tmp_path))
+        seen.append(rundir.best_lap(tmp_path))
         assert set(row) == set(train.no_evaluation(trainer.env.action_names))
     assert seen == [95.0, 95.0, 95.0, 93.5]
-    meta = ckpt.policy_meta(tmp_path / train.BEST_POLICY)
+    meta = ckpt.policy_meta(tmp_path / rundir.BEST_POLICY)
     assert meta["env_steps"] == 4000 and meta["lap_time_median"] == 93.5
     lines = (tmp_path / "evals" / "summary.jsonl").read_text().splitlines()
     assert len(lines) == 4 and json.loads(lines[1])["lap_time"] is None
@@ -147,7 +147,7 @@ def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
     assert json.loads(lines[2])["lap_time"] == 92.0
     # evaluate's default reads that policy (the 4th parameters: 4 x the initial).
     path, label = evaluate.resolve_checkpoint(tmp_path, "best")
-    assert (path.name, label) == (train.BEST_POLICY, "best")
+    assert (path.name, label) == (rundir.BEST_POLICY, "best")
     _, stats_t = evaluate._templates(trainer)
     params_t, _ = evaluate._templates(trainer)
     p, _, _ = ckpt.load_policy(path, params_t, stats_t, config)
@@ -158,9 +158,9 @@ def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
 
 
 def test_best_falls_back_to_latest_and_says_so(tmp_path):
-    (tmp_path / train.LATEST_POLICY).write_bytes(b"")
+    (tmp_path / rundir.LATEST_POLICY).write_bytes(b"")
     path, label = evaluate.resolve_checkpoint(tmp_path, "best")
-    assert path == Path(tmp_path) / train.LATEST_POLICY
+    assert path == Path(tmp_path) / rundir.LATEST_POLICY
     assert label.startswith("latest (no finished evaluation lap")
     with pytest.raises(FileNotFoundError, match="--checkpoint takes 'best'"):
         evaluate.resolve_checkpoint(tmp_path / "elsewhere", "latest")
@@ -171,22 +171,22 @@ def test_resume_drops_a_best_lap_found_after_the_checkpoint(tmp_path):
 
     def best_at(steps, lap):
         meta = {"env_steps": steps, "lap_time": lap}
-        ckpt.export_policy(tmp_path / train.BEST_POLICY, params, stats, BETA, meta)
+        ckpt.export_policy(tmp_path / rundir.BEST_POLICY, params, stats, BETA, meta)
 
     best_at(1000, 95.0)
-    train.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1500 steps
+    rundir.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1500 steps
     best_at(1800, 91.0)  # an evaluation after it, then a crash
     # Resumed from 1500: the 91 s lap belongs to iterations that are redone.
-    assert train.best_for_resume(tmp_path, 1500) == 95.0
-    assert ckpt.policy_meta(tmp_path / train.BEST_POLICY)["env_steps"] == 1000
+    assert rundir.best_for_resume(tmp_path, 1500) == 95.0
+    assert ckpt.policy_meta(tmp_path / rundir.BEST_POLICY)["env_steps"] == 1000
     # Without a best at the checkpoint, the later one is removed.
-    (tmp_path / train.BEST_AT_CHECKPOINT).unlink()
+    (tmp_path / rundir.BEST_AT_CHECKPOINT).unlink()
     best_at(1800, 91.0)
-    assert train.best_for_resume(tmp_path, 1500) == math.inf
-    assert not (tmp_path / train.BEST_POLICY).exists()
+    assert rundir.best_for_resume(tmp_path, 1500) == math.inf
+    assert not (tmp_path / rundir.BEST_POLICY).exists()
     # A best from before the checkpoint stays.
     best_at(1200, 93.0)
-    assert train.best_for_resume(tmp_path, 1500) == 93.0
+    assert rundir.best_for_resume(tmp_path, 1500) == 93.0
 
 
 def test_a_crash_before_the_best_copy_does_not_lose_the_best(tmp_path):
@@ -196,12 +196,12 @@ def test_a_crash_before_the_best_copy_does_not_lose_the_best(tmp_path):
 
     def best_at(steps, lap):
         meta = {"env_steps": steps, "lap_time": lap}
-        ckpt.export_policy(tmp_path / train.BEST_POLICY, params, stats, BETA, meta)
+        ckpt.export_policy(tmp_path / rundir.BEST_POLICY, params, stats, BETA, meta)
 
     best_at(1000, 95.0)
-    train.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1000 steps
+    rundir.keep_best_with_checkpoint(tmp_path)  # checkpoint at 1000 steps
     best_at(1400, 93.0)  # then the checkpoint at 1500 lands, a crash before the copy
-    assert train.best_for_resume(tmp_path, 1500) == 93.0  # resumed from 1500
+    assert rundir.best_for_resume(tmp_path, 1500) == 93.0  # resumed from 1500
     best_at(1800, 91.0)  # a new best after it, then a second crash
-    assert train.best_for_resume(tmp_path, 1500) == 93.0
-    assert ckpt.policy_meta(tmp_path / train.BEST_POLICY)["env_steps"] == 1400
+    assert rundir.best_for_resume(tmp_path, 1500) == 93.0
+    assert ckpt.policy_meta(tmp_path / rundir.BEST_POLICY)["env_steps"] == 1400

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a4wd_jax import baselines, cars, evaluate, make_env, references
+from a4wd_jax import baselines, cars, envelopes, evaluate, make_env, qss
 from a4wd_jax.baselines import ClassicalGains
 
 PARAMS = cars.make("active")
@@ -109,8 +109,8 @@ def test_the_classical_controller_laps_within_8_percent_of_the_qss_lap(car):
     tel, finished = classical_lap(car)
     assert finished
     lap = float(tel["lap_time"][-1])
-    qss = references.qss_lap(car)["standing"]["lap_time"]
-    assert qss < lap < 1.08 * qss, (lap, qss)
+    qss_time = qss.qss_lap(car)["standing"]["lap_time"]
+    assert qss_time < lap < 1.08 * qss_time, (lap, qss_time)
     assert np.all(np.isfinite(tel["speed"]))
 
 
@@ -119,7 +119,7 @@ def test_the_controllers_lap_lies_inside_the_envelope(car):
     """The envelope's second validation on the controller's lap: no quasi-steady
     sample more than 3 % outside it (and the lap has plenty of such samples)."""
     tel, _ = classical_lap(car)
-    check = references.lap_outside_envelope(references.envelope(car), tel)
+    check = qss.lap_outside_envelope(envelopes.envelope(car), tel)
     assert check["checked"] > 500
     assert check["outside"] == 0, check
 
@@ -137,21 +137,21 @@ def test_evaluate_drives_the_controller_without_a_run(tmp_path, capsys):
     assert car == "fixed_split" and tel["time"].size == summary["laps"][0]["steps"]
     assert "classical controller, fixed_split car" in capsys.readouterr().out
 
-    # The QSS overlay: analyze --qss puts the car's reference beside the lap.
-    from a4wd_jax import analyze
+    # The QSS overlay: report --qss puts the car's reference beside the lap.
+    from a4wd_jax import report
 
-    assert analyze.main([str(tmp_path / "lap_0.npz"), "--qss"]) == 0
-    report = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
-    ref = report["runs"]["lap_0"]["qss"]
-    qss = references.qss_lap("fixed_split")["standing"]["lap_time"]
-    assert ref["standing_lap_time"] == pytest.approx(qss, rel=1e-6)
+    assert report.main([str(tmp_path / "lap_0.npz"), "--qss"]) == 0
+    written = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
+    ref = written["runs"]["lap_0"]["qss"]
+    qss_time = qss.qss_lap("fixed_split")["standing"]["lap_time"]
+    assert ref["standing_lap_time"] == pytest.approx(qss_time, rel=1e-6)
     lap = summary["laps"][0]["lap_time"]
-    assert ref["lap_over_qss"] == pytest.approx(lap / qss, rel=1e-6)
+    assert ref["lap_over_qss"] == pytest.approx(lap / qss_time, rel=1e-6)
 
 
 def test_qss_telemetry_is_the_standing_lap_on_the_centre_line_distance():
-    tel = references.qss_telemetry("active")
-    lap = references.qss_lap("active")["standing"]
+    tel = qss.qss_telemetry("active")
+    lap = qss.qss_lap("active")["standing"]
     np.testing.assert_allclose(tel["speed"], lap["v"], rtol=1e-6)
     assert tel["time"][-1] == pytest.approx(lap["lap_time"], rel=1e-6)
     assert np.isinf(tel["lap_time"][:-1]).all()
@@ -182,16 +182,16 @@ def test_evaluate_names_an_unknown_car(capsys):
 
 
 def test_envelope_scale_is_one_on_the_boundary_and_linear_inside():
-    env = references.envelope("active")
+    env = envelopes.envelope("active")
     v = float(env.v[6])  # a grid speed: the boundary is a table value there
     top = env.a_x_max[6, 0]
     for frac in (1.0, 0.5, 1.2):
-        scale = references.envelope_scale(env, v, frac * top, 0.0)
+        scale = qss.envelope_scale(env, v, frac * top, 0.0)
         assert float(scale[0]) == pytest.approx(frac, rel=1e-6)
     # The lateral limit is a table point too: (coasting a_t, a_y,max), either side.
     corner = np.array([env.a_x_max[6, -1], -env.a_y_max[6]])
     for frac in (0.8, 1.1):
-        scale = references.envelope_scale(env, v, *(frac * corner))
+        scale = qss.envelope_scale(env, v, *(frac * corner))
         assert float(scale[0]) == pytest.approx(frac, rel=1e-6)
 
 
@@ -211,23 +211,23 @@ def _steady_lap(n=40, dt=0.05):
 
 def test_quasi_steady_keeps_steady_samples_and_drops_transients():
     lap = _steady_lap()
-    assert references.quasi_steady(lap)[1:-1].all()
+    assert qss.quasi_steady(lap)[1:-1].all()
     # One step whose a_x zig-zags (+1 m/s^2 then back): a central difference sees
     # no change there; its neighbours' one-sided rates do (20 m/s^3).
     zig = dict(lap, ax=lap["ax"] + np.where(np.arange(40) == 20, 1.0, 0.0))
-    keep = references.quasi_steady(zig)
+    keep = qss.quasi_steady(zig)
     assert not keep[19:22].any() and keep[5:18].all()
     # A wheel spinning down (its rim 3 m/s^2 slower than the body) is a transient.
     spin = dict(lap, wheel_speed=lap["wheel_speed"].copy())
     spin["wheel_speed"][10:, 0] -= 0.15 * np.arange(30)
-    assert not references.quasi_steady(spin)[11:-1].any()
+    assert not qss.quasi_steady(spin)[11:-1].any()
     # A spin's onset: the body slip grows by 0.01 rad per 0.05 s step, so the path
     # turns 0.2 rad/s slower than the body: v d(beta)/dt = 30 * 0.2 = 6 m/s^2 at
     # the start, over 2 m/s^2 (yaw rate, jerk and wheels stay steady).
     drift = dict(lap, vx=lap["vx"].copy(), vy=lap["vy"].copy())
     beta = np.where(np.arange(40) >= 20, 0.01 * (np.arange(40) - 20), 0.0)
     drift["vx"], drift["vy"] = lap["vx"] * np.cos(beta), lap["vx"] * np.sin(beta)
-    keep = references.quasi_steady(drift)
+    keep = qss.quasi_steady(drift)
     assert keep[1:19].all() and not keep[20:-1].any()
 
 
@@ -265,15 +265,15 @@ def test_committed_laps_lie_inside_their_cars_envelopes(path):
     tel, car = analysis.load_telemetry(path)
     skid = _skid_factor(path)
     if skid == 0.0:
-        env = references.envelope(car)
+        env = envelopes.envelope(car)
     else:
-        env = references.shipped_envelope(car, cars.make(car, skid_factor=skid))
+        env = envelopes.shipped_envelope(car, cars.make(car, skid_factor=skid))
         if env is None:
             pytest.skip(
                 f"no shipped envelope of the {car} car at skid factor {skid} "
                 "(python experiments/envelope_figure.py ships it)"
             )
-    check = references.lap_outside_envelope(env, tel)
+    check = qss.lap_outside_envelope(env, tel)
     # Not vacuous: at least 25 quasi-steady samples (1.25 s). The agents' laps are
     # jerky: the active seed-2 lap keeps 41 of its 1,800 samples.
     assert check["checked"] >= 25

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from a4wd_jax import analysis, analyze, cars, dynamics, evaluate, train
+from a4wd_jax import analysis, cars, dynamics, evaluate, report, train
 from a4wd_jax import env as E  # noqa: N812
 from a4wd_jax import gym as agym
 
@@ -245,20 +245,24 @@ def test_cli_trains_evaluates_and_compares_the_three_cars(
     assert summary["car"] == "fixed_split"
     assert analysis.load_telemetry(out / "lap_0.npz")[1] == "fixed_split"
 
-    # analyze --compare: the run, an active lap that names its car, and a passive
+    # report --compare: the run, an active lap that names its car, and a passive
     # lap written before the car's name was recorded (guessed from "gear").
     (_, tel, _, _), _ = rollouts
     analysis.save_telemetry(tmp_path / "active.npz", tel, "active")
     np.savez(tmp_path / "old_passive.npz", gear=np.ones_like(tel["time"]), **tel)
     compare = [str(tmp_path / "active.npz"), str(tmp_path / "old_passive.npz")]
-    code = analyze.main(
+    code = report.main(
         [str(run), "--compare", *compare, "--track", oval, "--out", str(tmp_path / "a")]
     )
     assert code == 0, capsys.readouterr().err
-    report = json.loads((tmp_path / "a" / "analysis.json").read_text())
-    assert [s["car"] for s in report["sources"]] == ["fixed_split", "active", "passive"]
-    assert len(report["phase_gain_percent"]) == 2
+    written = json.loads((tmp_path / "a" / "analysis.json").read_text())
+    assert [s["car"] for s in written["sources"]] == [
+        "fixed_split",
+        "active",
+        "passive",
+    ]
+    assert len(written["phase_gain_percent"]) == 2
     # A lap file naming a car this code does not know is refused, not guessed.
     analysis.save_telemetry(tmp_path / "odd.npz", tel, "hybrid")
-    assert analyze.main([str(tmp_path / "odd.npz"), "--track", oval]) == 2
+    assert report.main([str(tmp_path / "odd.npz"), "--track", oval]) == 2
     assert "unknown car 'hybrid'" in capsys.readouterr().err

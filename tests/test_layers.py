@@ -17,6 +17,8 @@ LOW_LAYERS = [
     "dynamics",
     "cars",
     "track",
+    "track_torcs",
+    "track_tumftm",
     "lidar",
     "raceline",
 ]
@@ -34,9 +36,12 @@ HIGHER = {
     "train",
     "evaluate",
     "analysis",
+    "lap_results",
+    "report",
     "plots",
     "baselines",
-    "references",
+    "envelopes",
+    "qss",
 }
 
 
@@ -81,3 +86,62 @@ def test_importing_physics_loads_no_learning_library():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "[]"
+
+
+def _module_level_imports(path: Path) -> set[str]:
+    """The package modules that ``path`` imports at its top level (not in functions)."""
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+            if node.module == "a4wd_jax":
+                names.update(f"a4wd_jax.{alias.name}" for alias in node.names)
+    return {n.split(".")[1] for n in names if n.startswith("a4wd_jax.")}
+
+
+def test_no_import_cycle_between_package_modules():
+    graph = {
+        p.stem: _module_level_imports(p) & {q.stem for q in PACKAGE.glob("*.py")}
+        for p in PACKAGE.glob("*.py")
+        if p.stem != "__init__"
+    }
+    state = {}  # 1: on the current path, 2: done
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            assert state.get(nxt) != 1, " -> ".join([*path, node, nxt])
+            if nxt not in state:
+                visit(nxt, [*path, node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [])
+    assert {"train", "track", "rundir"} <= graph.keys()  # the walk saw the package
+
+
+def test_package_imports_are_at_module_top_or_say_why_not():
+    """A function-local import of a package module hides the import graph; each one
+    left must carry a comment (on its line or the three above) that says why."""
+    hidden = []
+    for path in sorted(PACKAGE.glob("*.py")):
+        lines = path.read_text().splitlines()
+        tree = ast.parse("\n".join(lines))
+        top = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Import | ast.ImportFrom) or id(node) in top:
+                continue
+            mods = (
+                [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else [a.name for a in node.names]
+            )
+            if not any(m.split(".")[0] == "a4wd_jax" for m in mods):
+                continue
+            near = lines[max(node.lineno - 4, 0) : node.lineno]
+            if not any("#" in line for line in near):
+                hidden.append(f"{path.name}:{node.lineno}")
+    assert not hidden, hidden

@@ -16,7 +16,7 @@ from scipy import stats
 from a4wd_jax import config as cfg
 from a4wd_jax import distributions as dist
 from a4wd_jax import env as env_mod
-from a4wd_jax import networks, ppo, train
+from a4wd_jax import lap_results, networks, ppo, train
 from a4wd_jax.networks import ActorCritic
 
 A = 5
@@ -298,11 +298,11 @@ def test_median_lap_counts_unfinished_laps_as_infinitely_slow():
     def laps(*times):
         return [{"finished": t is not None, "lap_time": t or math.nan} for t in times]
 
-    assert train.median_lap(laps(80.0, 81.0, 90.0, None, None)) == 90.0
-    assert math.isinf(train.median_lap(laps(80.0, 81.0, None, None, None)))
-    assert train.median_lap(laps(80.0, 82.0)) == 81.0
-    assert math.isinf(train.median_lap(laps(80.0, None)))
-    assert math.isinf(train.median_lap([]))
+    assert lap_results.median_lap(laps(80.0, 81.0, 90.0, None, None)) == 90.0
+    assert math.isinf(lap_results.median_lap(laps(80.0, 81.0, None, None, None)))
+    assert lap_results.median_lap(laps(80.0, 82.0)) == 81.0
+    assert math.isinf(lap_results.median_lap(laps(80.0, None)))
+    assert math.isinf(lap_results.median_lap([]))
 
 
 def test_evaluation_summary_by_hand():
@@ -325,7 +325,7 @@ def test_evaluation_summary_by_hand():
     smp = [lap(88.2, 3900), lap(None, 500), lap(87.9, 3900)]
     std = np.array([[0.1, 0.4], [0.3, 0.2]])
     sat = np.array([[True, False], [True, True], [False, False], [True, False]])
-    s = train.evaluation_summary(
+    s = lap_results.evaluation_summary(
         det + smp, 5, [0, -1e-3, -3e-4, 3e-4, 1e-3], std, sat, ("steer", "pedal")
     )
     assert s["lap_time"] == 84.0 and s["finished"]  # the unperturbed lap's own

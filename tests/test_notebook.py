@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_evaluate_analyze import make_tiny_run
+from tests.test_evaluate_report import make_tiny_run
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")

@@ -5,27 +5,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a4wd_jax import cars, dynamics, references
+from a4wd_jax import cars, dynamics, envelopes, qss
 
 G = 9.80665
 
 
 @pytest.fixture(scope="module")
 def active():
-    return references.compute_envelope(
+    return envelopes.compute_envelope(
         "active", speeds=[10.0, 30.0, 60.0], n_lateral=3, keep_points=True
     )
 
 
 @pytest.fixture(scope="module")
 def passive():
-    return references.compute_envelope(
+    return envelopes.compute_envelope(
         "passive", speeds=[10.0, 30.0], n_lateral=3, keep_points=True
     )
 
 
 def _hold_error(point):
-    a_t, a_n = references.hold(point, duration=0.05)
+    a_t, a_n = envelopes.hold(point, duration=0.05)
     err = np.hypot(a_t.mean() - point.a_t, a_n.mean() - point.a_n)
     return err / max(np.hypot(point.a_t, point.a_n), 1.0)
 
@@ -57,18 +57,18 @@ def test_lateral_limit_agrees_with_ramp_steer(active, passive):
 
 def test_lateral_limit_is_at_least_the_constant_speed_one():
     """a_t free can only add lateral grip to the constant-speed limit (a_t >= 0)."""
-    trim = references._trim_for("active")
+    trim = envelopes._trim_for("active")
     v = 55.0
     starts = [trim.start(v, g, "lat") for g in (14.7, 7.4)]
-    free = references._best(trim, v, "lat", references._LATERAL_FLOOR, starts)
-    steady = references._best(trim, v, "lat", 0.0, starts)
+    free = envelopes._best(trim, v, "lat", envelopes._LATERAL_FLOOR, starts)
+    steady = envelopes._best(trim, v, "lat", 0.0, starts)
     assert free[1][7] > steady[1][7] and free[2][0] < 0.0 <= steady[2][0] + 1e-6
 
 
 @pytest.mark.parametrize("name, km_h", [("active", 307.8), ("passive", 302.3)])
 def test_top_speed_where_drive_equals_drag(name, km_h):
     """Top speeds of tests/test_dynamics.py's launches (307.8 / 302.3 km/h)."""
-    v = references.top_speed(name, lo=82.0, hi=87.0, tol=0.1)
+    v = envelopes.top_speed(name, lo=82.0, hi=87.0, tol=0.1)
     print(name, v * 3.6)
     assert abs(v * 3.6 - km_h) / km_h < 0.01
 
@@ -88,7 +88,7 @@ def test_qss_on_a_circle_is_the_analytic_lap(active):
         lo, hi = (mid, hi) if ok else (lo, mid)
     v = 0.5 * (lo + hi)
     s = np.arange(0.0, 2 * np.pi * R, 1.0)
-    lap = references.qss_profile(env, s, np.full_like(s, 1.0 / R), v_start=None)
+    lap = qss.qss_profile(env, s, np.full_like(s, 1.0 / R), v_start=None)
     assert np.allclose(lap["v"], v, rtol=1e-3)
     assert lap["lap_time"] == pytest.approx(2 * np.pi * R / v, rel=2e-3)
 
@@ -98,7 +98,7 @@ def _slip_held_run(v0, v1, sign):
     or braking (sign -1: ABS) on all four wheels with the slip held near the
     tyre's peak (0.9 of it)."""
     params = cars.make("active")
-    s_peak = references.peak_slip(params)
+    s_peak = envelopes.peak_slip(params)
     n = 2000
 
     def body(state, _):
@@ -117,11 +117,11 @@ def _slip_held_run(v0, v1, sign):
 
 
 def test_qss_straight_acceleration_matches_simulation(active):
-    env = references.compute_envelope(
+    env = envelopes.compute_envelope(
         "active", speeds=[10.0, 15.0, 20.0, 25.0, 30.0], n_lateral=2
     )
     s = np.arange(0.0, 400.0, 0.5)
-    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=10.0)
+    lap = qss.qss_profile(env, s, np.zeros_like(s), v_start=10.0)
     i = int(np.argmax(lap["v"] >= 28.0))  # the profile stops at the grid's top
     t_qss = float(np.interp(28.0, lap["v"][i - 1 : i + 1], lap["t"][i - 1 : i + 1]))
     t_sim = _slip_held_run(10.0, 28.0, 1.0)
@@ -131,9 +131,9 @@ def test_qss_straight_acceleration_matches_simulation(active):
 
 def test_qss_straight_braking_matches_simulation():
     """The QSS backward pass on a straight against an ABS stop, 28 -> 10 m/s."""
-    env = references.envelope("active")  # the shipped full grid
+    env = envelopes.envelope("active")  # the shipped full grid
     s = np.arange(0.0, 600.0, 0.5)
-    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=28.0, v_end=10.0)
+    lap = qss.qss_profile(env, s, np.zeros_like(s), v_start=28.0, v_end=10.0)
     v, t = lap["v"], lap["t"]
     top = int(np.argmax(v))  # accelerates from 28, then brakes to 10 at the end
     fall_v, fall_t = v[top:][::-1], t[top:][::-1]  # increasing v for np.interp
@@ -146,21 +146,21 @@ def test_qss_straight_braking_matches_simulation():
 def test_standing_start_and_cache_key(tmp_path, monkeypatch, active):
     env = active[0]
     s = np.arange(0.0, 500.0, 1.0)
-    lap = references.qss_profile(env, s, np.zeros_like(s), v_start=0.0)
+    lap = qss.qss_profile(env, s, np.zeros_like(s), v_start=0.0)
     assert lap["v"][0] == 0.0 and np.all(np.diff(lap["v"]) >= -1e-9)
     assert np.isfinite(lap["lap_time"])
-    k1 = references.params_key("active")
+    k1 = envelopes.params_key("active")
     changed = cars.make("active").replace(mass=jnp.float32(1200.0))
-    assert references.params_key("active", changed) != k1
-    assert references.params_key("active", speeds=(1.0,)) != k1
+    assert envelopes.params_key("active", changed) != k1
+    assert envelopes.params_key("active", speeds=(1.0,)) != k1
 
 
 def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
     """Rows are independent: the fixture's rows at 10 and 30 m/s plus a row trimmed
-    at 20 equal the grid (20, 30) trimmed at once; :func:`references.envelope`
+    at 20 equal the grid (20, 30) trimmed at once; :func:`envelopes.envelope`
     finds the old table by its key and trims only the new speed."""
-    full = references.compute_envelope("active", speeds=[20.0, 30.0], n_lateral=3)
-    merged = references.compute_envelope(
+    full = envelopes.compute_envelope("active", speeds=[20.0, 30.0], n_lateral=3)
+    merged = envelopes.compute_envelope(
         "active", speeds=[20.0, 30.0], n_lateral=3, reuse=active[0]
     )
     for a, b in zip(full.arrays(), merged.arrays(), strict=True):
@@ -168,39 +168,39 @@ def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
 
     shipped, cache = tmp_path / "shipped", tmp_path / "cache"
     shipped.mkdir()
-    monkeypatch.setattr(references, "SHIPPED_DIR", shipped)
+    monkeypatch.setattr(envelopes, "SHIPPED_DIR", shipped)
     monkeypatch.setenv("A4WD_CACHE", str(cache))
-    monkeypatch.setattr(references, "_MEMORY", {})
+    monkeypatch.setattr(envelopes, "_MEMORY", {})
     old = active[0]
-    key = references.params_key(
+    key = envelopes.params_key(
         "active", speeds=tuple(float(v) for v in old.v), n_lateral=3
     )
-    references.save_envelope(old, shipped / references.envelope_file("active", key))
+    envelopes.save_envelope(old, shipped / envelopes.envelope_file("active", key))
     # A table whose name does not match its grid's key is never reused.
-    references.save_envelope(
+    envelopes.save_envelope(
         full,
-        shipped / references.envelope_file("active", "0" * 16),  # sorts first
+        shipped / envelopes.envelope_file("active", "0" * 16),  # sorts first
     )
     trimmed = []
-    row = references._envelope_row
+    row = envelopes._envelope_row
     monkeypatch.setattr(
-        references,
+        envelopes,
         "_envelope_row",
         lambda trim, v, fraction: trimmed.append(v) or row(trim, v, fraction),
     )
-    env = references.envelope("active", speeds=(20.0, 30.0, 60.0), n_lateral=3)
+    env = envelopes.envelope("active", speeds=(20.0, 30.0, 60.0), n_lateral=3)
     assert trimmed == [20.0]
     np.testing.assert_array_equal(env.a_x_max[0], full.a_x_max[0])
     np.testing.assert_array_equal(env.a_x_max[1:], old.a_x_max[1:])
     with pytest.raises(ValueError, match="lateral fractions"):
-        references.compute_envelope("active", speeds=[20.0], n_lateral=4, reuse=old)
+        envelopes.compute_envelope("active", speeds=[20.0], n_lateral=4, reuse=old)
     # A truncated table (a writer killed mid-write) is passed over, not fatal.
-    (cache / references.envelope_file("active", "f" * 16)).write_bytes(b"PK\x03")
-    monkeypatch.setattr(references, "_MEMORY", {})
+    (cache / envelopes.envelope_file("active", "f" * 16)).write_bytes(b"PK\x03")
+    monkeypatch.setattr(envelopes, "_MEMORY", {})
     trimmed.clear()
     # (20, 30) is not on disk under its key; the cached (20, 30, 60) holds both rows
     # (an int speed keys as its float).
-    env = references.envelope("active", speeds=(20, 30.0), n_lateral=3)
+    env = envelopes.envelope("active", speeds=(20, 30.0), n_lateral=3)
     assert trimmed == [] and not list(cache.glob(".*"))
     np.testing.assert_array_equal(env.a_x_min, full.a_x_min)
 
@@ -208,17 +208,17 @@ def test_a_new_grid_trims_only_its_new_speeds(tmp_path, monkeypatch, active):
 def test_shipped_envelope_is_the_default_table_or_none(monkeypatch):
     """The shipped table of the default car is what `envelope` reads; a car that no
     table was shipped for gives None, not a trim (which would take minutes)."""
-    monkeypatch.setattr(references, "_MEMORY", {})
-    shipped = references.shipped_envelope("active")
+    monkeypatch.setattr(envelopes, "_MEMORY", {})
+    shipped = envelopes.shipped_envelope("active")
     assert shipped is not None
     for a, b in zip(
-        shipped.arrays(), references.envelope("active").arrays(), strict=True
+        shipped.arrays(), envelopes.envelope("active").arrays(), strict=True
     ):
         np.testing.assert_array_equal(a, b)
     monkeypatch.setattr(
-        references,
+        envelopes,
         "compute_envelope",
         lambda *a, **k: pytest.fail("shipped_envelope trimmed"),
     )
     odd = cars.make("active", skid_factor=0.7)
-    assert references.shipped_envelope("active", odd) is None
+    assert envelopes.shipped_envelope("active", odd) is None

@@ -88,7 +88,7 @@ def test_run_directory_records_provenance(finished_run, oval):
     saved = cfg.TrainConfig.from_json((finished_run / "config.json").read_text())
     assert saved == tiny_config(oval, total_steps=256)
     names = {p.name for p in finished_run.iterdir()}
-    assert {"config.json", "run.json", "metrics.csv", ckpt.CHECKPOINT} <= names
+    assert {"config.json", "run.json", "metrics.csv", rundir.CHECKPOINT} <= names
     assert not {n for n in names if n.endswith(".tmp")}
 
 
@@ -204,14 +204,14 @@ def test_resume_applies_what_may_change_and_records_it(finished_run, tmp_path, c
     # A plain resume keeps the new total (it is in config.json): nothing to do.
     assert train.main(["--resume", str(run), "--no-progress"]) == 0
     assert len(rows(run)) == 4
-    assert ckpt.checkpoint_meta(run)["env_steps"] == 512
+    assert rundir.checkpoint_meta(run)["env_steps"] == 512
     # The new eval_every was applied: evaluations after 384 and 512 steps.
     summary = (run / rundir.SUMMARY).read_text().splitlines()
     assert [json.loads(line)["env_steps"] for line in summary] == [384, 512]
 
 
 def test_checkpoint_is_keyed_by_name_without_derived_outputs(finished_run):
-    state, meta = ckpt.read_checkpoint(finished_run / ckpt.CHECKPOINT)
+    state, meta = ckpt.read_checkpoint(finished_run / rundir.CHECKPOINT)
     assert meta["iteration"] == 2 and meta["env_steps"] == 256
     # No evaluation yet (the tiny preset evaluates every 512 steps): NaN as null.
     assert meta["last_evaluation"]["env_steps"] is None
@@ -302,11 +302,11 @@ def _spoil(finished_run: Path, tmp_path: Path, how: str) -> Path:
     elif how == "wider network":  # as if the code's network had changed
         config["trunk"] = [32, 64]
     elif how == "corrupt checkpoint":
-        data = (run / ckpt.CHECKPOINT).read_bytes()
-        (run / ckpt.CHECKPOINT).write_bytes(data[: len(data) // 3])
+        data = (run / rundir.CHECKPOINT).read_bytes()
+        (run / rundir.CHECKPOINT).write_bytes(data[: len(data) // 3])
     elif how == "corrupt policy":
-        (run / train.BEST_POLICY).write_bytes(b"\x93not msgpack at all")
-        (run / train.LATEST_POLICY).write_bytes(b"")
+        (run / rundir.BEST_POLICY).write_bytes(b"\x93not msgpack at all")
+        (run / rundir.LATEST_POLICY).write_bytes(b"")
     (run / "config.json").write_text(json.dumps(config))
     return run
 
@@ -363,8 +363,8 @@ def test_the_same_seed_and_config_give_identical_runs(oval, finished_run, tmp_pa
         config, tmp_path / "again", progress=False, trainer=train.Trainer(config)
     )
     assert rows(tmp_path / "again") == rows(finished_run)
-    a, _ = ckpt.read_checkpoint(finished_run / ckpt.CHECKPOINT)
-    b, _ = ckpt.read_checkpoint(tmp_path / "again" / ckpt.CHECKPOINT)
+    a, _ = ckpt.read_checkpoint(finished_run / rundir.CHECKPOINT)
+    b, _ = ckpt.read_checkpoint(tmp_path / "again" / rundir.CHECKPOINT)
     assert sorted(a) == sorted(b)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
@@ -373,17 +373,17 @@ def test_the_same_seed_and_config_give_identical_runs(oval, finished_run, tmp_pa
 # A training process whose second checkpoint write is cut off half-way by SIGKILL.
 _TORN_WRITE = """
 import os, signal, sys
-from a4wd_jax import checkpoint as ckpt, train
-write, calls = ckpt._write_atomic, []
+from a4wd_jax import checkpoint as ckpt, rundir, train
+write, calls = ckpt.write_atomic, []
 def torn(path, data):
-    if path.name == ckpt.CHECKPOINT:
+    if path.name == rundir.CHECKPOINT:
         calls.append(path)
         if len(calls) == 2:
             with open(path.with_name(path.name + ".tmp"), "wb") as f:
                 f.write(data[: len(data) // 2])
             os.kill(os.getpid(), signal.SIGKILL)
     write(path, data)
-ckpt._write_atomic = torn
+ckpt.write_atomic = torn
 sys.exit(train.main(sys.argv[1:]))
 """
 
@@ -400,7 +400,7 @@ def _train_process(args, script=None):
 
 
 def _checkpointed_iteration(run: Path) -> int:
-    meta = ckpt.checkpoint_meta(run) if run.exists() else None
+    meta = rundir.checkpoint_meta(run) if run.exists() else None
     return -1 if meta is None else int(meta["iteration"])
 
 
@@ -441,7 +441,7 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     proc = _train_process(resume, script=_TORN_WRITE)
     proc.communicate()
     assert proc.returncode == -signal.SIGKILL
-    assert (run / (ckpt.CHECKPOINT + ".tmp")).exists()  # the torn write
+    assert (run / (rundir.CHECKPOINT + ".tmp")).exists()  # the torn write
     assert _checkpointed_iteration(run) > done  # the first write had landed whole
     # Resume; SIGINT after its next checkpoint saves and exits cleanly.
     done = _checkpointed_iteration(run)
@@ -466,8 +466,8 @@ def test_kills_and_interrupts_never_lose_the_run(oval, tmp_path):
     assert rows(run) == rows(ref)
     summary = "evals/summary.jsonl"
     assert (run / summary).read_text() == (ref / summary).read_text()
-    a, _ = ckpt.read_checkpoint(run / ckpt.CHECKPOINT)
-    b, _ = ckpt.read_checkpoint(ref / ckpt.CHECKPOINT)
+    a, _ = ckpt.read_checkpoint(run / rundir.CHECKPOINT)
+    b, _ = ckpt.read_checkpoint(ref / rundir.CHECKPOINT)
     for key in b:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert sorted(p.name for p in (run / "evals").glob("*.npz")) == sorted(

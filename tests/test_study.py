@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from a4wd_jax.train import BEST_POLICY, LATEST_POLICY
+from a4wd_jax.rundir import BEST_POLICY, LATEST_POLICY
 
 STUDY = Path(__file__).resolve().parents[1] / "experiments" / "study.py"
 

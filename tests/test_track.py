@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from a4wd_jax import track as tk
+from a4wd_jax import track_torcs as tt
+from a4wd_jax import track_tumftm as tu
 from tests.conftest import shared_file
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -30,7 +32,7 @@ def heading_turn(trk) -> float:
 
 
 def test_brondehach_xml_length_closure_and_direction():
-    b = tk.read_torcs(need(TORCS / "brondehach.xml"))
+    b = tt.read_torcs(need(TORCS / "brondehach.xml"))
     assert b.length == pytest.approx(3919.31, rel=5e-4)
     assert len(b.pieces) == 1048 and b.n_segments == 91
     assert b.closure_distance < 0.5
@@ -51,7 +53,7 @@ def test_brondehach_xml_length_closure_and_direction():
 
 
 def test_g_track_1_length():
-    b = tk.read_torcs(need(TORCS / "g-track-1.xml"))
+    b = tt.read_torcs(need(TORCS / "g-track-1.xml"))
     assert b.length == pytest.approx(2057.56, rel=5e-4)
     assert b.closure_distance < 0.5
     assert abs(abs(b.total_turn) - 2 * math.pi) < 1e-5
@@ -72,7 +74,7 @@ def test_shipped_brondehach_matches_the_loader():
 def test_tumftm_brands_hatch():
     path = need(TUMFTM / "BrandsHatch.csv")
     trk = tk.load(path)
-    poly = tk.polyline_length(path)
+    poly = tu.polyline_length(path)
     assert poly == pytest.approx(3904.5, abs=0.5)
     assert float(trk.length) == pytest.approx(poly, rel=5e-3)
     assert abs(abs(heading_turn(trk)) - 2 * math.pi) < 1e-3
@@ -83,7 +85,7 @@ def test_tumftm_brands_hatch():
 def test_entity_dropped_without_surfaces_xml(tmp_path):
     src = need(TORCS / "brondehach.xml")
     (tmp_path / "t.xml").write_text(src.read_text())
-    b = tk.read_torcs(tmp_path / "t.xml")
+    b = tt.read_torcs(tmp_path / "t.xml")
     # The track's own surfaces remain; surfaces.xml's are absent.
     assert b.surfaces["rroad"] == (1.1, 0.01) and "asphalt-lines" not in b.surfaces
     assert b.length == pytest.approx(3919.31, rel=5e-4)
@@ -291,11 +293,11 @@ CROSS_8 = (75.0, 225.0 + 1.5 * math.pi * R8 + R8)  # [m] s of the two passes
 def test_figure_eight_xml_loads_and_its_crossing_is_found(tmp_path):
     path = tmp_path / "eight.xml"
     path.write_text(torcs_xml(FIGURE_EIGHT))
-    b = tk.read_torcs(path)
+    b = tt.read_torcs(path)
     assert b.length == pytest.approx(LENGTH_8, rel=1e-9)
     assert b.total_turn == pytest.approx(0.0, abs=1e-9)
     assert b.closure_distance < 1e-6
-    assert tk.check_closed(b, str(path)) == 0
+    assert tt.check_closed(b, str(path)) == 0
     trk = tk.load(path)
     assert heading_turn(trk) == pytest.approx(0.0, abs=1e-4)
     assert trk.n == round(LENGTH_8)
@@ -311,7 +313,7 @@ def test_figure_eight_xml_loads_and_its_crossing_is_found(tmp_path):
     assert tk.crossings(tk.stadium(200.0, 40.0)).shape == (0, 2)
     two = tmp_path / "twice.xml"
     two.write_text(torcs_xml([("lft", 720.0, 50.0)]))
-    assert tk.check_closed(tk.read_torcs(two), "twice") == 2
+    assert tt.check_closed(tt.read_torcs(two), "twice") == 2
 
 
 @pytest.mark.parametrize(
@@ -326,17 +328,17 @@ def test_a_loop_that_does_not_close_is_refused(tmp_path, segments, why):
     path = tmp_path / "open.xml"
     path.write_text(torcs_xml(segments))
     with pytest.raises(tk.TrackError, match=f"open.xml: the loop does not cl.*{why}"):
-        tk.load_torcs(path)
+        tt.load_torcs(path)
 
 
 def test_wheel_2_the_torcs_figure_eight():
     path = need_wheel_2()
-    b = tk.read_torcs(path)
+    b = tt.read_torcs(path)
     # TORCS's trackgen (1.3.7) -z: length 6205.462891 m, end off by (-0.242, -0.095) m.
     assert b.length == pytest.approx(6205.462891, rel=1e-6)
     assert b.n_segments == 59 and len(b.pieces) == 1200
     assert b.closure_distance == pytest.approx(0.26, abs=0.01)
-    assert abs(b.total_turn) < 1e-6 and tk.check_closed(b, str(path)) == 0
+    assert abs(b.total_turn) < 1e-6 and tt.check_closed(b, str(path)) == 0
     trk = tk.load(path)
     assert trk.n == 6205 and abs(heading_turn(trk)) < 1e-4
     np.testing.assert_allclose(tk.crossings(trk), [[2383.1, 4947.6]], atol=0.5)
@@ -466,7 +468,7 @@ def test_torcs_xml_without_usable_segments(tmp_path, xml, why):
     path = tmp_path / "bare.xml"
     path.write_text(xml)
     with pytest.raises(tk.TrackError, match=f"bare.xml: {why}") as err:
-        tk.read_torcs(path)
+        tt.read_torcs(path)
     _assert_one_line(err, path)
 
 
@@ -507,9 +509,9 @@ def test_malformed_tumftm_csv(tmp_path, case):
 @pytest.mark.parametrize(
     "loader, name, why",
     [
-        (tk.read_torcs, "gone.xml", "gone.xml: no such file"),
-        (tk.load_torcs, "gone.xml", "gone.xml: no such file"),
-        (tk.load_tumftm, "gone.csv", "gone.csv: no such file"),
+        (tt.read_torcs, "gone.xml", "gone.xml: no such file"),
+        (tt.load_torcs, "gone.xml", "gone.xml: no such file"),
+        (tu.load_tumftm, "gone.csv", "gone.csv: no such file"),
         (tk.load, "gone.csv", "gone.csv: neither a shipped track .* nor a file"),
     ],
 )
@@ -523,20 +525,20 @@ def test_read_torcs_steps_are_callable_alone(tmp_path):
     # The loader's named steps, on the figure-eight's first turn.
     path = tmp_path / "eight.xml"
     path.write_text(torcs_xml(FIGURE_EIGHT))
-    top = tk.parse_torcs_xml(path)
-    main, segs = tk.torcs_sections(top, "eight")
+    top = tt.parse_torcs_xml(path)
+    main, segs = tt.torcs_sections(top, "eight")
     assert list(segs.children) == ["s0", "s1", "s2", "s3", "s4"]
     turn = segs.children["s1"]
-    length, r0, r1, arc = tk.torcs_segment_shape(turn, "lft", "s1", "eight")
+    length, r0, r1, arc = tt.torcs_segment_shape(turn, "lft", "s1", "eight")
     assert (r0, r1) == (R8, R8) and arc == pytest.approx(1.5 * math.pi)
-    steps = tk.torcs_segment_steps(turn, length, 4.0, "s1", "eight")
+    steps = tt.torcs_segment_steps(turn, length, 4.0, "s1", "eight")
     assert steps == int(length / 4.0) + 1
-    sub_len, arcs = tk.torcs_sub_segments("lft", length, r0, r1, arc, steps)
+    sub_len, arcs = tt.torcs_sub_segments("lft", length, r0, r1, arc, steps)
     assert sub_len * steps == pytest.approx(length) and sum(arcs) == pytest.approx(arc)
-    side = tk.torcs_side_defaults(main, "Left", "eight")
-    assert side == tk.TorcsSide()
-    nxt, w0, w1 = tk.torcs_segment_side(side, turn, "Left", "s1", "eight")
+    side = tt.torcs_side_defaults(main, "Left", "eight")
+    assert side == tt.TorcsSide()
+    nxt, w0, w1 = tt.torcs_segment_side(side, turn, "Left", "s1", "eight")
     assert nxt == side and (w0, w1) == (0.0, 0.0)
     sides = {sd: (side, 0.0, 0.0) for sd in ("Left", "Right")}
-    pieces = tk.torcs_segment_pieces(sub_len, arcs, 6.0, sides, (1.1, 0.01), {})
+    pieces = tt.torcs_segment_pieces(sub_len, arcs, 6.0, sides, (1.1, 0.01), {})
     assert len(pieces) == steps and pieces[0].curvature == pytest.approx(1 / R8)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from a4wd_jax import config as cfg
+from a4wd_jax import rundir, train
 from a4wd_jax import track as trk
-from a4wd_jax import train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,7 +94,7 @@ def test_resume_continues_bit_for_bit(oval, tmp_path, options):
 def test_a_deadline_stops_after_the_call_that_reaches_it(oval, tmp_path):
     import time
 
-    from a4wd_jax.checkpoint import checkpoint_meta
+    from a4wd_jax.rundir import checkpoint_meta
 
     config = tiny(oval, total_steps=128 * 3, checkpoint_every=100, eval_every=10**6)
     trainer = train.Trainer(config)
@@ -127,9 +127,8 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(oval, tmp_path):
 
     with pytest.raises(train.TrainingError, match="iteration 3"):
         train.train(config, tmp_path, progress=False, trainer=Poisoned(config))
-    from a4wd_jax import checkpoint as ckpt
 
-    assert ckpt.checkpoint_meta(tmp_path)["iteration"] == 2
+    assert rundir.checkpoint_meta(tmp_path)["iteration"] == 2
 
 
 _DEVICE_SCRIPT = """

@@ -1,4 +1,4 @@
-"""evaluate and analyze end to end on a tiny training run (shared by the notebook)."""
+"""evaluate and report end to end on a tiny training run (shared by the notebook)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from a4wd_jax import analysis, analyze, evaluate, train
+from a4wd_jax import analysis, evaluate, report, train
 from a4wd_jax import config as cfg
 from a4wd_jax import track as trk
 
@@ -78,7 +78,7 @@ def test_evaluate_without_checkpoint_fails_cleanly(tmp_path, capsys):
     assert "config.json" in capsys.readouterr().err
 
 
-def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
+def test_report_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
     run_copy = tmp_path / "run"
     run_copy.mkdir()
     for name in ("config.json", "metrics.csv"):
@@ -88,7 +88,7 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
         (evaluated / "lap_0.npz").read_bytes()
     )
     out = tmp_path / "analysis"
-    code = analyze.main(
+    code = report.main(
         [
             str(run_copy),
             "--compare",
@@ -101,7 +101,7 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
         ]
     )
     assert code == 0
-    report = json.loads((out / "analysis.json").read_text())
+    written = json.loads((out / "analysis.json").read_text())
     for key in (
         "sources",
         "turn_table",
@@ -111,8 +111,8 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
         "learning_curve",
         "figures",
     ):
-        assert key in report
-    for run in report["runs"].values():
+        assert key in written
+    for run in written["runs"].values():
         assert set(run) == {
             "lap",
             "gg_envelope",
@@ -129,11 +129,11 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
     # Both sources drive the same lap (the same compiled evaluation program): zero
     # gain wherever a phase has samples. The gain's formula is checked by hand in
     # tests/test_analysis.py::test_phase_gain_by_hand.
-    (gain,) = report["phase_gain_percent"].values()
+    (gain,) = written["phase_gain_percent"].values()
     for v in gain.values():
         assert v["mean"] is None or v["mean"] == pytest.approx(0.0)
-    assert [t["label"] for t in report["turn_table"]] == ["C1", "C2"]
-    curve = report["learning_curve"]["evaluated"]
+    assert [t["label"] for t in written["turn_table"]] == ["C1", "C2"]
+    curve = written["learning_curve"]["evaluated"]
     assert curve["env_steps"] == 256
     pngs = sorted(out.rglob("*.png"))
     names = {p.name for p in pngs}
@@ -142,7 +142,7 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
     assert any(n.startswith("lap_") for n in names)
     assert any(n.startswith("map_speed_") for n in names)
     assert any(n.startswith("map_torque_") for n in names)
-    listed = [report["figures"][k] for k in report["figures"]]
+    listed = [written["figures"][k] for k in written["figures"]]
     flat = [p for v in listed for p in (v if isinstance(v, list) else [v])]
     assert sorted(Path(p) for p in flat) == pngs
     for p in pngs:
@@ -152,19 +152,19 @@ def test_analyze_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
 
 
 def test_a_run_stands_for_its_own_lap_then_the_committed_best_lap(tmp_path):
-    """`analyze` and the notebook take a campaign run directory as committed: its
+    """`report` and the notebook take a campaign run directory as committed: its
     `evaluation/best/lap_0.npz`; a user's own `evaluate` lap comes first."""
     import shutil
 
     run = tmp_path / "run"
     with pytest.raises(FileNotFoundError, match="evaluation/best/lap_0.npz"):
-        analyze._latest_lap(run)
+        report._latest_lap(run)
     lap = (
         Path(__file__).resolve().parents[1]
         / "experiments/results/campaign/passive_clipped_gaussian_s2/evaluation/best"
     )
     (run / "evaluation" / "best").mkdir(parents=True)
     shutil.copy(lap / "lap_0.npz", run / "evaluation" / "best" / "lap_0.npz")
-    assert analyze._latest_lap(run) == run / "evaluation" / "best" / "lap_0.npz"
+    assert report._latest_lap(run) == run / "evaluation" / "best" / "lap_0.npz"
     shutil.copy(lap / "lap_0.npz", run / "evaluation" / "lap_0.npz")
-    assert analyze._latest_lap(run) == run / "evaluation" / "lap_0.npz"
+    assert report._latest_lap(run) == run / "evaluation" / "lap_0.npz"

@@ -1,4 +1,4 @@
-"""The study's figures: ``python -m a4wd_jax.analyze RUN_DIR [--compare ...]``.
+"""The study's figures: ``python -m a4wd_jax.report RUN_DIR [--compare ...]``.
 
 Each source is a run directory or a telemetry ``.npz``. For a run directory the lap
 is ``RUN_DIR/evaluation/lap_0.npz`` (written by :mod:`a4wd_jax.evaluate`) if it
@@ -22,7 +22,7 @@ Writes to ``--out`` (default ``RUN_DIR/analysis`` or ``<npz folder>/analysis``):
 * ``learning_curve.png``: explored and exploited lap times against env steps (run
   directories only);
 * with ``--qss``, each lap figure's speed panel also shows the car's quasi-steady-state
-  lap on the race line (:func:`a4wd_jax.references.qss_telemetry`) and
+  lap on the race line (:func:`a4wd_jax.qss.qss_telemetry`) and
   ``analysis.json`` the lap's ratio to it;
 * ``analysis.json``: the numbers behind every figure (:func:`a4wd_jax.analysis.analyse`
   per source, the per-phase combined-g gain of the first source over each other one,
@@ -49,8 +49,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from a4wd_jax import analysis as an  # noqa: E402
-from a4wd_jax import cars, plots, xla_cache  # noqa: E402
+from a4wd_jax import cars, plots, qss, raceline, xla_cache  # noqa: E402
 from a4wd_jax import track as trk  # noqa: E402
+from a4wd_jax.files import json_safe  # noqa: E402
 
 WHEEL_COLORS = {
     "FL": "tab:blue",
@@ -195,7 +196,7 @@ def _save(fig, path: Path) -> Path:
 
 def fig_lap(src: Source, turns, path: Path, qss: dict | None = None) -> Path:
     """Steering, wheel torques, speeds and track position against distance (and the
-    car's QSS speed profile, if given: :func:`a4wd_jax.references.qss_telemetry`)."""
+    car's QSS speed profile, if given: :func:`a4wd_jax.qss.qss_telemetry`)."""
     t = src.telemetry
     s = np.asarray(t["episode_distance"], np.float64)
     net = an.net_torque(t)
@@ -525,8 +526,6 @@ def fig_seed_curves(bands: dict, path: Path, references: dict | None = None) -> 
 
 def _qss_profiles(sources) -> dict:
     """{(car, track name): QSS telemetry} of the sources' cars on their tracks."""
-    from a4wd_jax import raceline, references
-
     lines, out = {}, {}
     for src in sources:
         key = (src.car, src.track.name)
@@ -534,11 +533,11 @@ def _qss_profiles(sources) -> dict:
             continue
         if src.track.name not in lines:
             lines[src.track.name] = raceline.min_curvature(src.track)
-        out[key] = references.qss_telemetry(src.car, lines[src.track.name])
+        out[key] = qss.qss_telemetry(src.car, lines[src.track.name])
     return out
 
 
-def analyze(
+def write_report(
     specs: list[str],
     out: str | Path | None = None,
     track: str = "brondehach",
@@ -623,14 +622,14 @@ def analyze(
         },
         "figures": figures,
     }
-    report = an.json_safe(report)
+    report = json_safe(report)
     (out / "analysis.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     return report
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m a4wd_jax.analyze",
+        prog="python -m a4wd_jax.report",
         description="GG-diagrams, lap and turn plots, track maps and the learning "
         "curve of a run directory or a telemetry .npz (and others to compare).",
     )
@@ -650,12 +649,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--qss",
         action="store_true",
-        help="overlay each car's quasi-steady-state lap (a4wd_jax.references)",
+        help="overlay each car's quasi-steady-state lap (a4wd_jax.qss)",
     )
     args = p.parse_args(argv)
     xla_cache.enable()
     try:
-        report = analyze(
+        report = write_report(
             [args.source, *args.compare], args.out, args.track, args.labels, args.qss
         )
     except (FileNotFoundError, ValueError) as e:
