@@ -518,6 +518,138 @@ def _tree_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves))
 
 
+def integrate_substeps(params, config: EnvConfig, car0, controls, surface):
+    """Stage 1 of `step`: ``config.substeps`` physics steps at constant controls and
+    surface.
+
+    Returns:
+      (car1, phys, xs, ys, ax, ay): the car after the step, the last substep's
+      ``info``, the positions after every substep ``[substeps]``, and the body's
+      accelerations averaged over the substeps.
+    """
+
+    def body(car, _):
+        car, phys = dynamics.step(params, car, controls, surface)
+        return car, (car.x, car.y, phys["ax"], phys["ay"])
+
+    # The last substep outside the scan, so that its info need not be carried.
+    car_pre, (xs, ys, axs, ays) = jax.lax.scan(
+        body, car0, None, length=config.substeps - 1
+    )
+    car1, phys = dynamics.step(params, car_pre, controls, surface)
+    xs = jnp.append(xs, car1.x)
+    ys = jnp.append(ys, car1.y)
+    ax = (jnp.sum(axs) + phys["ax"]) / config.substeps
+    ay = (jnp.sum(ays) + phys["ay"]) / config.substeps
+    return car1, phys, xs, ys, ax, ay
+
+
+def fall_back_if_non_finite(track, ps: EnvState, car1, phys, ax, ay):
+    """Stage 2 of `step`: the step's Frenet pose, or, where anything came out NaN or
+    infinite, the previous state (itself made finite: it is, unless handed in).
+
+    Returns:
+      (finite, car1, s1, d1, angle1, ax, ay, phys); ``finite`` False means the step
+      fell back and the episode ends (``term_non_finite``).
+    """
+    car0 = ps.car
+    s1, d1, angle1 = _frenet(track, car1, ps.s)
+    finite = _tree_finite(car1) & jnp.isfinite(ax) & jnp.isfinite(ay)
+    finite = finite & jnp.isfinite(s1) & jnp.isfinite(d1)
+    car1 = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(finite, a, _finite(b)), car1, car0
+    )
+    s1 = jnp.where(finite, s1, _finite(ps.s))
+    d1 = jnp.where(finite, d1, _finite(ps.d))
+    angle1 = jnp.where(finite, angle1, _finite(ps.angle))
+    ax = jnp.where(finite, ax, 0.0)
+    ay = jnp.where(finite, ay, 0.0)
+    phys = jax.tree_util.tree_map(lambda v: jnp.where(finite, v, 0.0), phys)
+    return finite, car1, s1, d1, angle1, ax, ay, phys
+
+
+def lap_time_at_finish(config, ps: EnvState, xs, ys, r_progress, finite):
+    """Stage 3 of `step`: the lap time, interpolated inside the step at which the
+    finish distance is crossed (NaN until then, then kept).
+
+    The substeps' progress comes from their positions along the step's initial
+    tangent, rescaled to the exact end-of-step progress ``r_progress``; the crossing
+    is interpolated linearly within its substep.
+    """
+    car0 = ps.car
+    distance = ps.distance + r_progress
+    steps = ps.steps + 1
+    time_prev = ps.steps.astype(jnp.float32) * config.dt
+    time = steps.astype(jnp.float32) * config.dt
+    h0 = car0.yaw - ps.angle
+    along = (xs - car0.x) * jnp.cos(h0) + (ys - car0.y) * jnp.sin(h0)
+    along = jnp.concatenate([jnp.zeros(1), along])
+    total = along[-1]
+    moving = jnp.abs(total) > 1e-6
+    frac_path = jnp.where(
+        moving,
+        along / jnp.where(moving, total, 1.0),
+        jnp.linspace(0.0, 1.0, along.size),
+    )
+    cum = ps.distance + frac_path * r_progress  # [substeps + 1]
+    need = config.finish_distance
+    crossed = (cum[1:] >= need) & (cum[:-1] < need)
+    k = jnp.argmax(crossed)
+    lo, hi = cum[k], cum[k + 1]
+    frac = jnp.clip((need - lo) / jnp.where(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+    t_cross = time_prev + (k + frac) * dynamics.DT
+    finished = distance >= need
+    just_finished = finished & jnp.isnan(ps.lap_time) & finite
+    return jnp.where(
+        just_finished, jnp.where(jnp.any(crossed), t_cross, time), ps.lap_time
+    )
+
+
+def terminations(
+    track,
+    config: EnvConfig,
+    ps: EnvState,
+    car1,
+    s1,
+    d1,
+    angle1,
+    r_progress,
+    r_act,
+    finite,
+):
+    """Stage 4 of `step`: which of `TERMINATIONS` ends the episode (the first that
+    holds, in that order) and its reward (Eq. 3; ``reward_non_finite`` after a
+    fall-back).
+
+    Returns:
+      (flags [len(TERMINATIONS)] booleans, any_term, r_ter).
+    """
+    distance = ps.distance + r_progress
+    steps = ps.steps + 1
+    finished = distance >= config.finish_distance
+    v_s = track_speed(track, s1, d1, angle1, car1.vx, car1.vy)
+    tpos = trk.track_pos(track, s1, d1)
+    episode_reward_pre = ps.episode_reward + r_progress - r_act
+    conditions = jnp.stack(
+        [
+            finished,
+            body_touches_barrier(track, s1, d1, angle1, config),
+            jnp.abs(tpos) > config.off_track,
+            jnp.cos(angle1) < 0.0,
+            v_s < config.backwards_speed,
+            (steps > config.low_progress_steps) & (episode_reward_pre < 0.0),
+        ]
+    )
+    conditions = conditions & finite
+    first = jnp.argmax(conditions)
+    any_term = jnp.any(conditions)
+    flags = (jnp.arange(len(TERMINATIONS)) == first) & any_term
+    rewards = jnp.array([getattr(config, f"reward_{t}") for t in TERMINATIONS])
+    r_ter = jnp.where(any_term, rewards[first], 0.0)
+    r_ter = jnp.where(finite, r_ter, config.reward_non_finite)
+    return flags, any_term, r_ter
+
+
 def step(
     params: dynamics.VehicleParams,
     track: trk.Track,
@@ -526,6 +658,10 @@ def step(
     action: jax.Array,
 ) -> State:
     """One agent step (pure function form of :meth:`RacingEnv.step`).
+
+    The action's penalty and physics controls, then four stages that a test can call
+    alone: `integrate_substeps`, `fall_back_if_non_finite`, `lap_time_at_finish`,
+    `terminations`; then the rewards, the next observation and the telemetry.
 
     Args:
       params, track, config: the environment.
@@ -549,92 +685,24 @@ def step(
     # driven by its physics controls (the fixed split's pedal on all four wheels).
     r_act = action_penalty(action, config)
     controls = cars.controls(config.car, jnp.clip(action, -1.0, 1.0))
+    surface = wheel_surface(params, track, ps.s, ps.d, ps.angle)
 
-    car0 = ps.car
-    angle0 = ps.angle
-    surface = wheel_surface(params, track, ps.s, ps.d, angle0)
-
-    def body(car, _):
-        car, phys = dynamics.step(params, car, controls, surface)
-        return car, (car.x, car.y, phys["ax"], phys["ay"])
-
-    # The last substep outside the scan, so that its info need not be carried.
-    car_pre, (xs, ys, axs, ays) = jax.lax.scan(
-        body, car0, None, length=config.substeps - 1
+    car1, phys, xs, ys, ax, ay = integrate_substeps(
+        params, config, ps.car, controls, surface
     )
-    car1, phys = dynamics.step(params, car_pre, controls, surface)
-    xs = jnp.append(xs, car1.x)
-    ys = jnp.append(ys, car1.y)
-    ax = (jnp.sum(axs) + phys["ax"]) / config.substeps
-    ay = (jnp.sum(ays) + phys["ay"]) / config.substeps
-
-    s1, d1, angle1 = _frenet(track, car1, ps.s)
-    finite = _tree_finite(car1) & jnp.isfinite(ax) & jnp.isfinite(ay)
-    finite = finite & jnp.isfinite(s1) & jnp.isfinite(d1)
-    # Fallback: the previous state, itself made finite (it is, unless handed in).
-    car1 = jax.tree_util.tree_map(
-        lambda a, b: jnp.where(finite, a, _finite(b)), car1, car0
+    finite, car1, s1, d1, angle1, ax, ay, phys = fall_back_if_non_finite(
+        track, ps, car1, phys, ax, ay
     )
-    s1 = jnp.where(finite, s1, _finite(ps.s))
-    d1 = jnp.where(finite, d1, _finite(ps.d))
-    angle1 = jnp.where(finite, angle1, _finite(angle0))
-    ax = jnp.where(finite, ax, 0.0)
-    ay = jnp.where(finite, ay, 0.0)
-    phys = jax.tree_util.tree_map(lambda v: jnp.where(finite, v, 0.0), phys)
-
     r_progress = wrap_progress(s1 - ps.s, track.length)
-    distance = ps.distance + r_progress
+    lap_time = lap_time_at_finish(config, ps, xs, ys, r_progress, finite)
+    flags, any_term, r_ter = terminations(
+        track, config, ps, car1, s1, d1, angle1, r_progress, r_act, finite
+    )
+
     steps = ps.steps + 1
-    time_prev = ps.steps.astype(jnp.float32) * config.dt
     time = steps.astype(jnp.float32) * config.dt
-
-    # Lap time: substep progress from positions along the step's initial tangent,
-    # rescaled to the exact end-of-step progress.
-    h0 = car0.yaw - angle0
-    along = (xs - car0.x) * jnp.cos(h0) + (ys - car0.y) * jnp.sin(h0)
-    along = jnp.concatenate([jnp.zeros(1), along])
-    total = along[-1]
-    moving = jnp.abs(total) > 1e-6
-    frac_path = jnp.where(
-        moving,
-        along / jnp.where(moving, total, 1.0),
-        jnp.linspace(0.0, 1.0, along.size),
-    )
-    cum = ps.distance + frac_path * r_progress  # [substeps + 1]
-    need = config.finish_distance
-    crossed = (cum[1:] >= need) & (cum[:-1] < need)
-    k = jnp.argmax(crossed)
-    lo, hi = cum[k], cum[k + 1]
-    frac = jnp.clip((need - lo) / jnp.where(hi > lo, hi - lo, 1.0), 0.0, 1.0)
-    t_cross = time_prev + (k + frac) * dynamics.DT
-    finished = distance >= need
-    just_finished = finished & jnp.isnan(ps.lap_time) & finite
-    lap_time = jnp.where(
-        just_finished, jnp.where(jnp.any(crossed), t_cross, time), ps.lap_time
-    )
-
-    v_s = track_speed(track, s1, d1, angle1, car1.vx, car1.vy)
-    tpos = trk.track_pos(track, s1, d1)
-    episode_reward_pre = ps.episode_reward + r_progress - r_act
-    conditions = jnp.stack(
-        [
-            finished,
-            body_touches_barrier(track, s1, d1, angle1, config),
-            jnp.abs(tpos) > config.off_track,
-            jnp.cos(angle1) < 0.0,
-            v_s < config.backwards_speed,
-            (steps > config.low_progress_steps) & (episode_reward_pre < 0.0),
-        ]
-    )
-    conditions = conditions & finite
-    first = jnp.argmax(conditions)
-    any_term = jnp.any(conditions)
-    flags = (jnp.arange(len(TERMINATIONS)) == first) & any_term
-    rewards = jnp.array([getattr(config, f"reward_{t}") for t in TERMINATIONS])
-    r_ter = jnp.where(any_term, rewards[first], 0.0)
-    r_ter = jnp.where(finite, r_ter, config.reward_non_finite)
+    distance = jnp.where(finite, ps.distance + r_progress, _finite(ps.distance))
     r_progress = jnp.where(finite, r_progress, 0.0)
-    distance = jnp.where(finite, distance, _finite(ps.distance))
     reward = r_progress + r_ter - r_act
     terminated = any_term | ~finite
     truncated = (steps >= config.limit_steps) & ~terminated

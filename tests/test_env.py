@@ -502,3 +502,97 @@ def test_brax_ppo_trains_on_the_env(monkeypatch):
     assert np.isfinite(float(metrics["eval/episode_reward"]))
     leaves = jax.tree_util.tree_leaves(params)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+
+
+# -- env.step's stages, each called alone ------------------------------------------
+
+
+def test_integrate_substeps_is_substeps_physics_steps_and_their_mean_acceleration(
+    env, start
+):
+    ps = place(env, start, 100.0, vx=30.0).pipeline_state
+    controls = jnp.array([0.1, 0.5, 0.5, 0.5, 0.5])
+    surface = E.wheel_surface(env.params, env.track, ps.s, ps.d, ps.angle)
+    car1, phys, xs, ys, ax, ay = jax.jit(
+        lambda c: E.integrate_substeps(env.params, env.config, c, controls, surface)
+    )(ps.car)
+    # A second implementation: a Python loop of dynamics.step.
+    step = jax.jit(lambda c: dynamics.step(env.params, c, controls, surface))
+    car, axs, x_path = ps.car, [], []
+    for _ in range(env.config.substeps):
+        car, info = step(car)
+        axs.append(float(info["ax"]))
+        x_path.append(float(car.x))
+    assert xs.shape == (env.config.substeps,)
+    np.testing.assert_allclose(np.asarray(xs), x_path, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(float(car1.vx), float(car.vx), rtol=1e-6)
+    np.testing.assert_allclose(float(ax), np.mean(axs), rtol=1e-5, atol=1e-6)
+    assert float(phys["ax"]) == pytest.approx(axs[-1], rel=1e-5, abs=1e-6)
+
+
+def test_fall_back_keeps_the_previous_state_when_the_step_is_not_finite(env, start):
+    ps = place(env, start, 50.0, d=1.0, vx=20.0).pipeline_state
+    bad = ps.car.replace(vx=jnp.float32(jnp.nan))
+    phys = {"ax": jnp.float32(1.0)}
+    finite, car1, s1, d1, angle1, ax, ay, phys1 = E.fall_back_if_non_finite(
+        env.track, ps, bad, phys, jnp.float32(2.0), jnp.float32(3.0)
+    )
+    assert not bool(finite)
+    assert float(car1.vx) == float(ps.car.vx) and float(s1) == float(ps.s)
+    assert float(d1) == float(ps.d) and float(angle1) == float(ps.angle)
+    assert (float(ax), float(ay), float(phys1["ax"])) == (0.0, 0.0, 0.0)
+    # A finite step passes through, projected: the car's own pose.
+    finite, car1, s1, d1, *_ = E.fall_back_if_non_finite(
+        env.track, ps, ps.car, phys, jnp.float32(2.0), jnp.float32(3.0)
+    )
+    assert bool(finite) and float(d1) == pytest.approx(1.0, abs=1e-3)
+    assert float(s1) == pytest.approx(50.0, abs=1e-2)
+
+
+def test_lap_time_is_interpolated_inside_the_crossing_substep(env, start):
+    # A car on the straight, 1.0 m short of the finish at 20 m/s: the step covers
+    # 1.0 m in 0.05 s, so the line is crossed at 0.5 m, i.e. half way through the
+    # step: 100 steps taken before, so t = 100 * 0.05 + 0.025 = 5.025 s.
+    n, cfg = env.config.substeps, env.config
+    ps = place(env, start, 10.0, vx=20.0).pipeline_state
+    ps = ps.replace(
+        distance=jnp.float32(cfg.finish_distance - 0.5),
+        steps=jnp.int32(100),
+        lap_time=jnp.float32(jnp.nan),
+    )
+    x0, h = float(ps.car.x), float(ps.car.yaw - ps.angle)
+    along = np.arange(1, n + 1) * (1.0 / n)  # constant speed: 1.0 m in n substeps
+    xs = jnp.asarray(x0 + along * math.cos(h), jnp.float32)
+    ys = jnp.asarray(float(ps.car.y) + along * math.sin(h), jnp.float32)
+    lap = E.lap_time_at_finish(cfg, ps, xs, ys, jnp.float32(1.0), jnp.bool_(True))
+    assert float(lap) == pytest.approx(100 * cfg.dt + 0.5 * cfg.dt, abs=1e-4)
+    # Not yet there: NaN kept; already finished: the old time kept.
+    short = E.lap_time_at_finish(cfg, ps, xs, ys, jnp.float32(0.4), jnp.bool_(True))
+    assert math.isnan(float(short))
+    done = ps.replace(lap_time=jnp.float32(3.0))
+    kept = E.lap_time_at_finish(cfg, done, xs, ys, jnp.float32(1.0), jnp.bool_(True))
+    assert float(kept) == 3.0
+
+
+def test_terminations_pick_the_first_condition_and_its_reward(env, start):
+    cfg = env.config
+    ps = place(env, start, 50.0, vx=20.0).pipeline_state
+    off = 1.5 * float(env.track.width_left[50])  # track_pos 1.5 > off_track 1.2
+    fine = E.terminations(
+        env.track, cfg, ps, ps.car, ps.s, ps.d, ps.angle,
+        jnp.float32(1.0), jnp.float32(0.2), jnp.bool_(True),
+    )  # fmt: skip
+    assert not bool(fine[1]) and float(fine[2]) == 0.0
+    flags, any_term, r_ter = E.terminations(
+        env.track, cfg, ps, ps.car, ps.s, jnp.float32(off), ps.angle,
+        jnp.float32(1.0), jnp.float32(0.2), jnp.bool_(True),
+    )  # fmt: skip
+    i = E.TERMINATIONS.index("off_track")
+    assert bool(any_term) and bool(flags[i]) and int(jnp.sum(flags)) == 1
+    assert float(r_ter) == cfg.reward_off_track
+    # A non-finite step ends with reward_non_finite and no other flag.
+    flags, any_term, r_ter = E.terminations(
+        env.track, cfg, ps, ps.car, ps.s, jnp.float32(off), ps.angle,
+        jnp.float32(1.0), jnp.float32(0.2), jnp.bool_(False),
+    )  # fmt: skip
+    assert not bool(any_term) and float(r_ter) == cfg.reward_non_finite
