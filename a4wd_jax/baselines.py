@@ -175,13 +175,17 @@ def scaled_envelope(env, lateral: float, drive: float, brake: float):
 PLAN_MARGIN = {"lateral": 0.95, "drive": 1.0, "brake": 0.9}
 
 
-def make_plan(car: str, track, margin: dict | None = None, spacing: float = 1.0):
+def make_plan(
+    car: str | cars.Car, track, margin: dict | None = None, spacing: float = 1.0
+):
     """Car ``car``'s race line on ``track`` and its QSS profile from a standing start
     (the envelope scaled by ``margin``, default `PLAN_MARGIN`).
 
     Args:
-      car: a car kind (:data:`a4wd_jax.cars.KINDS`). track: a loaded `Track`.
+      car: a `cars.Car` (or a car kind of :data:`a4wd_jax.cars.KINDS`, built once
+        here). track: a loaded `Track`.
     """
+    car = cars.build(car)
     margin = PLAN_MARGIN if margin is None else margin
     line = raceline.min_curvature(track)
     env = scaled_envelope(envelopes.envelope(car), **margin)
@@ -193,7 +197,7 @@ def make_plan(car: str, track, margin: dict | None = None, spacing: float = 1.0)
         centre_length=jnp.asarray(line.centre_length, jnp.float32),
         v_ref=jnp.asarray(np.maximum(prof["v"], 3.0), jnp.float32),
         a_ref=jnp.asarray(prof["a_x"], jnp.float32),
-        peak_slip=jnp.asarray(envelopes.peak_slip(cars.make(car)), jnp.float32),
+        peak_slip=jnp.asarray(envelopes.peak_slip(car.params), jnp.float32),
     )
 
 
@@ -330,7 +334,8 @@ def classical_action(
     5. Torques to the car's action (`torque_action` or `pedal_action`).
     """
     g = ClassicalGains() if gains is None else gains
-    passive = car == "passive"
+    kind = cars.kind(car)
+    passive = kind.engine
     delta, s_line = steering_command(plan, telemetry, params, g)
     delta = jnp.clip(delta, -params.steer_lock, params.steer_lock)
     v = jnp.maximum(telemetry["vx"], 0.0)
@@ -338,7 +343,7 @@ def classical_action(
     force_x = params.mass * a_cmd + params.drag_coefficient * v * v
     fz = jnp.maximum(telemetry["fz"], 0.0)
     grip = wheel_grip(telemetry, params, g)
-    if car == "active":
+    if kind.per_wheel:  # only a torque per wheel makes a yaw moment
         r_ref = yaw_rate_reference(delta, v, params, g, g.yaw_cap * G)
         yaw_moment = params.yaw_inertia * g.k_r * (r_ref - telemetry["yaw_rate"])
     else:
@@ -348,7 +353,7 @@ def classical_action(
     limit = g.slip_margin * plan.peak_slip
     torque = torque * slip_cut(torque, telemetry["slip_ratio"], limit, g)
     steer = delta / params.steer_lock
-    if car == "active":
+    if kind.per_wheel:
         wheels = torque_action(torque, telemetry["wheel_omega"], params)
         return jnp.concatenate([steer[None], wheels])
     full = full_drive_torque(telemetry, params, passive)

@@ -383,6 +383,16 @@ class CarKind:
     def action_size(self) -> int:
         return len(self.action_names)
 
+    @property
+    def engine(self) -> bool:
+        """Driven through an engine and gearbox (else four wheel motors)."""
+        return self.physics == "passive"
+
+    @property
+    def per_wheel(self) -> bool:
+        """The action sets each wheel's torque (else one pedal for all four)."""
+        return self.action_size == 5
+
 
 _KINDS = {
     "active": CarKind(
@@ -438,7 +448,9 @@ def controls(name: str, action: jax.Array) -> jax.Array:
             f"the {name} car takes {car.action_size} action components "
             f"{car.action_names}, got shape {action.shape}"
         )
-    return fixed_split_controls(action) if name == "fixed_split" else action
+    if car.per_wheel or car.engine:  # the physics takes the action as it is
+        return action
+    return fixed_split_controls(action)  # one pedal on the four motors
 
 
 def check_params(name: str, params: VehicleParams) -> None:
@@ -451,18 +463,85 @@ def check_params(name: str, params: VehicleParams) -> None:
         )
 
 
-def make(name: str, skid_factor: float = 0.0) -> VehicleParams:
+def make(
+    name: str, skid_factor: float = 0.0, figures: dict | None = None
+) -> VehicleParams:
     """The parameters of car kind ``name`` (one of :data:`KINDS`).
 
     ``"fixed_split"`` gives the active car's parameters: it is an action map on
     them (:func:`controls`), not another car.
 
+    Args:
+      name: the car kind.
+      skid_factor: TORCS's skid factor in [0, 1].
+      figures: the TORCS-style figures (:data:`CAR7`'s keys; default :data:`CAR7`),
+        e.g. :func:`a4wd_jax.car_torcs.read_car` of another TORCS car file.
+
     Raises:
-      ValueError: an unknown kind (the message lists the valid ones) or a skid factor
-        outside [0, 1].
+      ValueError: an unknown kind (the message lists the valid ones), a skid factor
+        outside [0, 1] or figures without one of :data:`CAR7`'s keys.
     """
     builders = {"active": active_4wd, "passive": passive_4wd}
     physics = kind(name).physics
     if not (isinstance(skid_factor, int | float) and 0.0 <= skid_factor <= 1.0):
         raise ValueError(f"skid_factor must be a number in [0, 1], got {skid_factor!r}")
-    return builders[physics](skid_factor=float(skid_factor))
+    figures = CAR7 if figures is None else figures
+    missing = sorted(set(CAR7) - set(figures))
+    if missing:
+        raise ValueError(f"car figures lack {missing} (every key of cars.CAR7)")
+    return builders[physics](skid_factor=float(skid_factor), car=figures)
+
+
+@dataclasses.dataclass(frozen=True)
+class Car:
+    """A car as one value: its kind (action map) and its physics parameters.
+
+    Built once (:func:`build`) and passed down: to the env (`a4wd_jax.env.make_env`),
+    the envelopes and the QSS lap (`a4wd_jax.envelopes`, `a4wd_jax.qss`), the
+    classical controller (`a4wd_jax.baselines`) and, through the env, the trainer,
+    so no layer rebuilds it from a name.
+    """
+
+    kind: CarKind
+    params: VehicleParams
+    skid_factor: float = 0.0
+    figures: str = "car7-trb1"  # where the figures came from (a label)
+
+    @property
+    def name(self) -> str:
+        return self.kind.name
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return self.kind.action_names
+
+    @property
+    def action_size(self) -> int:
+        return self.kind.action_size
+
+
+def build(
+    name: str | Car,
+    skid_factor: float = 0.0,
+    figures: dict | None = None,
+    source: str = "car7-trb1",
+) -> Car:
+    """Car kind ``name`` as a `Car` (a `Car` is returned as it is).
+
+    Args:
+      name: a car kind (:data:`KINDS`) or a `Car`.
+      skid_factor, figures: as for :func:`make`. source: a label of the figures.
+    """
+    if isinstance(name, Car):
+        return name
+    params = make(name, skid_factor, figures)
+    source = source if figures is not None else "car7-trb1"
+    return Car(kind(name), params, float(skid_factor), source)
+
+
+def name_and_params(car: str | Car, params=None) -> tuple[str, VehicleParams]:
+    """(kind name, parameters) of a car given as a `Car`, or as a name with optional
+    parameters (built with :func:`make` when not given)."""
+    if isinstance(car, Car):
+        return car.name, car.params
+    return car, make(car) if params is None else params

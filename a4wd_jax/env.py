@@ -822,7 +822,7 @@ class RacingEnv(Env):
 
 
 def make_env(
-    car: str = "active",
+    car: str | cars.Car = "active",
     track: str | Path | trk.Track = "brondehach",
     **overrides: Any,
 ) -> RacingEnv:
@@ -832,6 +832,8 @@ def make_env(
       car: ``"active"`` (steer + 4 wheel torques), ``"passive"`` (steer + pedal:
         engine and gearbox) or ``"fixed_split"`` (steer + pedal: the active car's
         motors and brakes, the pedal on all four wheels); :data:`a4wd_jax.cars.KINDS`.
+        Or a `a4wd_jax.cars.Car` (built once with `cars.build`, e.g. from other
+        figures): its parameters and skid factor are used as they are.
       track: a shipped track name, a TORCS ``.xml`` / TUMFTM ``.csv`` / ``.npz`` path,
         or a `Track`.
       **overrides: fields of `EnvConfig` (e.g. ``finish_distance``, ``time_limit``,
@@ -850,8 +852,21 @@ def make_env(
         raise ValueError(
             f"unknown environment option(s) {unknown}: expected some of {sorted(names)}"
         )
-    config = EnvConfig(car=car, **overrides)
-    params = cars.make(car, skid_factor=config.skid_factor)
+    if isinstance(car, cars.Car):
+        if overrides.get("skid_factor", car.skid_factor) != car.skid_factor:
+            raise ValueError(
+                f"skid_factor={overrides['skid_factor']!r} contradicts the Car's own "
+                f"{car.skid_factor!r}: build the Car with it (cars.build)"
+            )
+        config = EnvConfig(
+            car=car.name,
+            skid_factor=car.skid_factor,
+            **{k: v for k, v in overrides.items() if k != "skid_factor"},
+        )
+        params = car.params
+    else:
+        config = EnvConfig(car=car, **overrides)
+        params = cars.make(car, skid_factor=config.skid_factor)
     if not isinstance(track, trk.Track):
         track = trk.load(track)
     return RacingEnv(params, track, config)

@@ -95,7 +95,7 @@ def peak_slip(params: dynamics.VehicleParams) -> float:
 _N_X = 10
 
 
-def _trim_quantities(params, name, gear, v, s_peak, x):
+def _trim_quantities(params, car: cars.CarKind, gear, v, s_peak, x):
     """Everything the trim problems need, as one vector (its Jacobian by jacfwd).
 
     Returns [a_t, a_n_model - a_n, Mz / (m l), torque residuals (4) or 0, torque
@@ -126,7 +126,7 @@ def _trim_quantities(params, name, gear, v, s_peak, x):
     lever = params.wheel_x[0]
 
     t_brake = params.brake_torque
-    if name == "passive":
+    if car.engine:
         train = params.powertrain
         g = jnp.asarray(gear, jnp.int32)
         ratio = pt.pick(train.gearbox.ratios, g) * train.gearbox.final_drive
@@ -145,11 +145,11 @@ def _trim_quantities(params, name, gear, v, s_peak, x):
     lsd = jnp.ones(2, dtype=v.dtype)
     lsd_sign = jnp.zeros(2, dtype=v.dtype)
     lsd_comp = jnp.zeros(2, dtype=v.dtype)
-    if name == "active":
+    if car.per_wheel:  # a torque per wheel, each within its motor's and brake's
         t_max = pt.motor_torque_limit(omega, params.powertrain)
         residual = jnp.zeros(4, dtype=v.dtype)
         margins = jnp.concatenate([(t_max - t_req) / 1e3, (t_req + t_brake) / 1e3])
-    elif name == "fixed_split":
+    elif not car.engine:  # one pedal on the four motors and brakes
         t_max = pt.motor_torque_limit(omega, params.powertrain)
         t_cmd = jnp.where(pedal > 0.0, pedal * t_max, pedal * t_brake)
         residual = (t_cmd - t_req) / 1e3
@@ -231,16 +231,18 @@ _ROWS_LSD_COMP = [35, 36]  # equalities (complementarity)
 class _Trim:
     """Jitted values and Jacobians of the trim quantities for one car kind."""
 
-    def __init__(self, name: str, params=None):
+    def __init__(self, name: str | cars.Car, params=None):
+        name, params = cars.name_and_params(name, params)
         self.name = name
+        self.kind = car = cars.kind(name)
         with jax.enable_x64(True):
-            self.params = _f64(cars.make(name) if params is None else params)
+            self.params = _f64(params)
         self.s_peak = peak_slip(self.params)
         lock = float(self.params.steer_lock)
 
         def values_and_jac(x, v, gear):
             fun = lambda z: _trim_quantities(  # noqa: E731
-                self.params, name, gear, v, self.s_peak, z
+                self.params, car, gear, v, self.s_peak, z
             )
             return fun(x), jax.jacfwd(fun)(x)
 
@@ -250,9 +252,9 @@ class _Trim:
             (-_BOUND_BETA, _BOUND_BETA),
             (-lock, lock),
             *[(-_MAX_KAPPA, _MAX_KAPPA)] * 4,
-            (-1.0, 1.0) if name != "active" else (0.0, 0.0),
+            (0.0, 0.0) if car.per_wheel else (-1.0, 1.0),  # the pedal
             (0.0, 60.0),
-            *[(-3.0, 3.0) if name == "passive" else (0.0, 0.0)] * 2,
+            *[(-3.0, 3.0) if car.engine else (0.0, 0.0)] * 2,  # LSD transfers
         ]
         self._cache = (None, None)
 
@@ -290,7 +292,7 @@ class _Trim:
                 return -sign * val[0] / 10.0, -sign * jac[0] / 10.0
 
         eq_rows = [1, 2]
-        if self.name != "active":
+        if not self.kind.per_wheel:
             eq_rows += list(range(3, 7))
         ineq_rows = list(range(7, 19))
         bounds = list(self.bounds)
@@ -352,7 +354,11 @@ class _Trim:
         wheelbase = float(self.params.wheel_x[0] - self.params.wheel_x[2])
         delta = wheelbase * a_n / max(v, 1.0) ** 2
         k = {"max": 0.08, "min": -0.08, "lat": 0.01}[mode] * scale
-        p = {"max": 0.8, "min": -0.3, "lat": 0.1}[mode] if self.name != "active" else 0
+        p = (
+            {"max": 0.8, "min": -0.3, "lat": 0.1}[mode]
+            if not self.kind.per_wheel
+            else 0
+        )
         beta = -0.02 * scale
         return np.array([beta, np.clip(delta, -0.3, 0.3), k, k, k, k, p, a_n, 0, 0])
 
@@ -364,7 +370,7 @@ def _gears(trim: _Trim, v: float) -> list[int]:
     speed within -3 .. +15 % of ``v / R`` (the wheel slips); the trim checks it again
     at its own wheel speeds.
     """
-    if trim.name != "passive":
+    if not trim.kind.engine:
         return [0]
     train = trim.params.powertrain
     n = int(train.gearbox.ratios.shape[0])
@@ -395,7 +401,7 @@ _LSD_LOCK_SPEED = 35.0
 def _best(trim, v, mode, target, starts):
     best = None
     modes = _LSD_MODES[:1]
-    if trim.name == "passive" and v <= _LSD_LOCK_SPEED and (mode == "lat" or target):
+    if trim.kind.engine and v <= _LSD_LOCK_SPEED and (mode == "lat" or target):
         modes = _LSD_MODES
     combos = [(g, m) for g in _gears(trim, v) for m in modes]
     for gear, lsd_mode in combos:
@@ -598,6 +604,8 @@ def compute_envelope(
     Returns:
       The :class:`Envelope` (and the list of :class:`TrimPoint` if ``keep_points``).
     """
+    if isinstance(name, cars.Car):  # its own parameters, as they are
+        name, params = name.name, name.params
     trim = _trim_for(name, params)
     fraction = lateral_fractions(n_lateral)
     speeds = np.asarray(speeds, float)
@@ -640,8 +648,8 @@ def compute_envelope(
 _TRIMS: dict[str, _Trim] = {}
 
 
-def _trim_for(name: str, params=None) -> _Trim:
-    if params is not None:
+def _trim_for(name: str | cars.Car, params=None) -> _Trim:
+    if params is not None or isinstance(name, cars.Car):
         return _Trim(name, params)
     if name not in _TRIMS:
         _TRIMS[name] = _Trim(name)
@@ -706,9 +714,9 @@ def speed_grid(name: str, params=None) -> tuple[float, ...]:
     23.73 m/s (first gear, 8050 rpm) and 0.6 % at 32.41 m/s (second gear), and a
     committed lap's quasi-steady sample 3.3 % beyond the table.
     """
-    if name != "passive":
+    name, params = cars.name_and_params(name, params)
+    if not cars.kind(name).engine:
         return SPEEDS
-    params = cars.make(name) if params is None else params
     train = params.powertrain
     ratios = np.asarray(train.gearbox.ratios) * float(train.gearbox.final_drive)
     r = float(np.mean(params.wheel_radius))
@@ -724,7 +732,7 @@ def speed_grid(name: str, params=None) -> tuple[float, ...]:
 
 def params_key(name: str, params=None, **grid) -> str:
     """Hash of the car's parameters, the grid and :data:`ENVELOPE_VERSION`."""
-    params = cars.make(name) if params is None else params
+    name, params = cars.name_and_params(name, params)
     h = hashlib.sha256(f"{name}|{ENVELOPE_VERSION}|{sorted(grid.items())}".encode())
     for leaf in jax.tree_util.tree_leaves(params):
         a = np.asarray(leaf)
@@ -774,7 +782,7 @@ def save_envelope(env: Envelope, path) -> None:
 
 
 def envelope(
-    name: str,
+    name: str | cars.Car,
     speeds=None,
     n_lateral: int = N_LATERAL,
     params=None,
@@ -788,7 +796,11 @@ def envelope(
     parameters on another grid lacks) and written there. The key covers every parameter
     leaf, the grid and :data:`ENVELOPE_VERSION`, so a changed car or grid recomputes
     instead of reading a stale file. ``speeds`` defaults to :func:`speed_grid`.
+
+    ``name`` is a car kind (its parameters ``params``, default `cars.make`'s) or a
+    `cars.Car`, whose parameters are used as they are.
     """
+    name, params = cars.name_and_params(name, params)
     speeds = speed_grid(name, params) if speeds is None else speeds
     speeds = tuple(float(v) for v in speeds)  # the key's spelling of the grid
     key = params_key(name, params, speeds=tuple(speeds), n_lateral=n_lateral)
@@ -815,6 +827,7 @@ def _load_envelope(name: str, path) -> Envelope:
 def shipped_path(name: str, params=None) -> pathlib.Path:
     """Where the package ships car ``name``'s table with ``params`` on the default
     grid (:data:`SHIPPED_DIR`; the file need not exist)."""
+    name, params = cars.name_and_params(name, params)
     speeds = tuple(float(v) for v in speed_grid(name, params))
     key = params_key(name, params, speeds=speeds, n_lateral=N_LATERAL)
     return SHIPPED_DIR / envelope_file(name, key)
@@ -824,6 +837,7 @@ def shipped_envelope(name: str, params=None) -> Envelope | None:
     """The package's shipped table of car ``name`` with ``params`` on the default
     grid (:func:`shipped_path`), or ``None`` where none is shipped; never trims
     (``experiments/envelope_figure.py`` ships the tables)."""
+    name, params = cars.name_and_params(name, params)
     path = shipped_path(name, params)
     return _load_envelope(name, path) if path.exists() else None
 
@@ -863,12 +877,13 @@ def hold(point: TrimPoint, params=None, duration: float = 0.1):
     Returns:
       (a_t, a_n) [m/s^2] per step, along and across the velocity (float64).
     """
-    name = point.car
+    name, params = cars.name_and_params(point.car, params)
+    car = cars.kind(name)
     with jax.enable_x64(True):
-        p = _f64(cars.make(name) if params is None else params)
+        p = _f64(params)
         beta, delta, pedal = point.x[0], point.x[1], point.x[6]
         v = point.v
-        if name == "passive":
+        if car.engine:
             drive = pt.GearboxState(
                 gear=jnp.int32(point.gear),
                 shift_timer=jnp.float64(0.0),
@@ -891,7 +906,7 @@ def hold(point: TrimPoint, params=None, duration: float = 0.1):
             powertrain=drive,
         )
         steer = delta / float(p.steer_lock)
-        if name == "active":
+        if car.per_wheel:
             omega = jnp.asarray(point.omega)
             t_req = point.torque
             t_max = np.asarray(pt.motor_torque_limit(omega, p.powertrain))
@@ -899,7 +914,7 @@ def hold(point: TrimPoint, params=None, duration: float = 0.1):
                 t_req >= 0, t_req / t_max, t_req / np.asarray(p.brake_torque)
             )
             controls = jnp.asarray([steer, *act], f64)
-        elif name == "fixed_split":
+        elif not car.engine:  # one pedal on the four motors
             controls = jnp.asarray([steer, pedal, pedal, pedal, pedal], f64)
         else:
             controls = jnp.asarray([steer, pedal], f64)

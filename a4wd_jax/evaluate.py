@@ -169,7 +169,7 @@ CONTROLLERS = ("classical",)
 
 
 def evaluate_controller(
-    car: str,
+    car: str | cars.Car,
     controller: str = "classical",
     track: str = "brondehach",
     laps: int = 1,
@@ -181,10 +181,11 @@ def evaluate_controller(
         raise ValueError(
             f"controller must be one of {list(CONTROLLERS)}, got {controller!r}"
         )
-    cars.kind(car)  # ValueError naming the kinds
+    vehicle = cars.build(car)  # built once, passed down (ValueError naming kinds)
+    car = vehicle.name
     out = Path(out) if out is not None else Path(f"{controller}_{car}")
-    env = make_env(car=car, track=track)
-    plan = baselines.make_plan(car, env.track)
+    env = make_env(car=vehicle, track=track)
+    plan = baselines.make_plan(vehicle, env.track)
     run = jax.jit(lambda key: baselines.drive_classical(env, plan, key))
     out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -5,10 +5,14 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a4wd_jax import cars, dynamics, powertrain
+from a4wd_jax import baselines, car_torcs, cars, dynamics, envelopes, powertrain
+from a4wd_jax import env as env_mod
+from a4wd_jax import track as trk
 from tests.conftest import shared_file
 
 # GfParmGetNum's unit conversions for the units car7-trb1 uses.
@@ -175,3 +179,78 @@ def test_make_rejects_bad_input():
         cars.make("active", skid_factor=-1.0)
     assert dynamics.action_size(cars.make("active")) == 5
     assert dynamics.action_size(cars.make("passive")) == 2
+
+
+# -- a car as a value; another TORCS car file -------------------------------------
+
+
+def test_car_file_reader_gives_car7_exactly():
+    figures, filled = car_torcs.read_car(shared_file("torcs", "car7-trb1.xml"))
+    assert filled == []
+    assert figures == cars.CAR7  # every figure, bit for bit (CAR7 is typed by hand)
+
+
+def test_a_second_torcs_car_file_builds_both_cars():
+    path = shared_file("torcs", "pw-206wrc.xml")
+    with pytest.raises(car_torcs.CarFileError, match="lsd_slip_bias"):
+        car_torcs.read_car(path)  # a 4WD rally car: its rear differential has none
+    figures, filled = car_torcs.read_car(path, fallback=cars.CAR7)
+    assert filled == ["lsd_locking_brake_torque", "lsd_locking_torque", "lsd_slip_bias"]
+    # Figures read off pw-206wrc.xml by hand.
+    assert figures["mass"] == 1350.0
+    assert figures["final_drive"] == 6.85  # 4WD: the central differential's ratio
+    assert figures["brake_pressure"] == 15000e3  # 15000 kPa
+    assert figures["gear_ratios"][0] == 2.232 and len(figures["gear_ratios"]) == 6
+    assert figures["wheel_y"] == (0.81, 0.82)
+    for name in ("active", "passive"):
+        car = cars.build(name, figures=figures, source="pw-206wrc")
+        assert float(car.params.mass) == pytest.approx(1350.0)
+        assert car.params.mass != cars.make(name).mass
+        state = dynamics.init_state(car.params, speed=20.0)
+        controls = jnp.array([0.1, 0.5, 0.5, 0.5, 0.5][: car.action_size])
+        state, info = dynamics.step(car.params, state, controls)
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in info.values())
+    passive = cars.make("passive", figures=figures)
+    overall = np.asarray(passive.powertrain.gearbox.ratios)
+    assert overall[0] * float(passive.powertrain.gearbox.final_drive) == pytest.approx(
+        2.232 * 6.85, rel=1e-6
+    )
+
+
+def test_car_file_reader_refuses_bad_files(tmp_path):
+    with pytest.raises(car_torcs.CarFileError, match="no such file"):
+        car_torcs.read_car(tmp_path / "none.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<params><section name='Car'>")
+    with pytest.raises(car_torcs.CarFileError, match="malformed"):
+        car_torcs.read_car(bad)
+    odd = tmp_path / "odd.xml"
+    odd.write_text(
+        "<params><section name='Car'>"
+        "<attnum name='mass' unit='stone' val='180'/></section></params>"
+    )
+    with pytest.raises(car_torcs.CarFileError, match="unknown unit 'stone'"):
+        car_torcs.read_car(odd)
+    with pytest.raises(ValueError, match="car figures lack"):
+        cars.make("active", figures={"mass": 1000.0})
+
+
+def test_a_car_value_is_built_once_and_passed_down(monkeypatch):
+    car = cars.build("fixed_split")
+    assert car.name == "fixed_split" and car.action_size == 2
+    same = jax.tree_util.tree_leaves(cars.make("active"))
+    for a, b in zip(jax.tree_util.tree_leaves(car.params), same, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert cars.build(car) is car
+
+    def no_rebuild(*args, **kwargs):
+        raise AssertionError("a layer rebuilt the car from its name")
+
+    monkeypatch.setattr(cars, "make", no_rebuild)
+    env = env_mod.make_env(car=car, track=trk.stadium(200.0, 60.0))
+    assert env.params is car.params and env.car == "fixed_split"
+    assert envelopes.envelope(car).car == "fixed_split"  # the shipped table
+    plan = baselines.make_plan(car, env.track)
+    assert float(plan.peak_slip) == pytest.approx(envelopes.peak_slip(car.params))
+    with pytest.raises(ValueError, match="skid_factor"):
+        env_mod.make_env(car=car, skid_factor=0.3)

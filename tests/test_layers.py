@@ -16,6 +16,7 @@ LOW_LAYERS = [
     "powertrain",
     "dynamics",
     "cars",
+    "car_torcs",
     "track",
     "track_torcs",
     "track_tumftm",
