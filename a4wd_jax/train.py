@@ -745,8 +745,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--distributed",
         action="store_true",
-        help="call jax.distributed.initialize() (several hosts)",
+        help="call jax.distributed.initialize() (several processes or hosts); "
+        "without the three flags below it detects SLURM, Open MPI, Kubernetes or "
+        "Cloud TPU, or reads JAX_COORDINATOR_ADDRESS",
     )
+    p.add_argument("--coordinator", help="--distributed: HOST:PORT of process 0")
+    p.add_argument("--num-processes", type=int, help="--distributed: process count")
+    p.add_argument("--process-id", type=int, help="--distributed: this process's rank")
     return p
 
 
@@ -840,7 +845,15 @@ def main(argv: list[str] | None = None) -> int:
     run = None
     try:
         if args.distributed:
-            jax.distributed.initialize()
+            jax.distributed.initialize(
+                coordinator_address=args.coordinator,
+                num_processes=args.num_processes,
+                process_id=args.process_id,
+            )
+        elif {args.coordinator, args.num_processes, args.process_id} != {None}:
+            raise ValueError(
+                "--coordinator, --num-processes and --process-id go with --distributed"
+            )
         if args.resume:
             run, config = resume_config(args)
         else:

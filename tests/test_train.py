@@ -199,3 +199,65 @@ def test_build_env_passes_every_env_setting_of_the_config():
     assert env.config.finish_distance == 1234.0
     assert env.config.time_limit == 56.0
     assert env.track.name == trk.load(config.track).name
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_process_on_two_devices(oval, tmp_path):
+    """A real multi-process run: two local processes joined by
+    ``jax.distributed.initialize`` (CPU collectives: gloo), one device each, the envs
+    split across them, against one process with two devices on the same seed. The
+    collectives sum in another order, so the states agree to float32 rounding grown
+    over 8 iterations (the two-device test's tolerance), not bit for bit."""
+    flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    common = [
+        sys.executable, "-m", "a4wd_jax.train", "--preset", "tiny", "--track", oval,
+        "--no-progress", "--set", "finish_distance=300.0", "--set", "time_limit=20.0",
+    ]  # fmt: skip
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [*common, "--out", str(tmp_path / "two"), "--distributed"]
+            + ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
+            + ["--process-id", str(i)],
+            env=dict(os.environ, XLA_FLAGS=flags),
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    logs = [p.communicate(timeout=900)[0] for p in procs]
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log[-3000:]
+    one = subprocess.run(
+        [*common, "--out", str(tmp_path / "one")],
+        env=dict(
+            os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=2"
+        ),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert one.returncode == 0, one.stderr[-3000:]
+    from a4wd_jax import checkpoint as ckpt
+
+    a, meta_a = ckpt.read_checkpoint(tmp_path / "two" / rundir.CHECKPOINT)
+    b, meta_b = ckpt.read_checkpoint(tmp_path / "one" / rundir.CHECKPOINT)
+    assert meta_a["env_steps"] == meta_b["env_steps"] == 1024
+    assert a.keys() == b.keys()
+    learned = [k for k in a if k.startswith(("params/", "obs_stats/", "opt_state/"))]
+    assert learned
+    for key in learned:
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-6, err_msg=key)
+    # Only process 0 wrote the run directory; both processes finished it.
+    assert all("done: 1024 env steps" in log for log in logs)
