@@ -274,14 +274,16 @@ def quasi_steady(
 
 
 def lap_outside_envelope(
-    env: Envelope, telemetry: dict, tolerance: float = 0.03
+    env: Envelope, telemetry: dict, tolerance: float = 0.03, near: float = 0.9
 ) -> dict:
     """The second validation of an envelope (issue 12): a lap's quasi-steady samples
     (:func:`quasi_steady`) against the car's envelope (:func:`envelope_scale`).
 
     Returns:
       dict: ``checked`` (quasi-steady samples below the top speed), ``outside``
-      (those beyond ``1 + tolerance``), ``max_scale`` and its ``speed``.
+      (those beyond ``1 + tolerance``), ``near_limit`` (those at ``near`` of the
+      envelope or beyond: where a lap tests the envelope; a sample far inside it says
+      nothing about the limit), ``max_scale`` and its ``speed``.
     """
     keep = quasi_steady(telemetry)
     a_t, a_n = path_accelerations(telemetry)
@@ -292,11 +294,18 @@ def lap_outside_envelope(
     finite = np.isfinite(scale) & keep[keep]
     if not finite.any():
         none = float("nan")
-        return {"checked": 0, "outside": 0, "max_scale": none, "speed": none}
+        return {
+            "checked": 0,
+            "outside": 0,
+            "near_limit": 0,
+            "max_scale": none,
+            "speed": none,
+        }
     worst = int(np.argmax(np.where(finite, scale, -np.inf)))
     return {
         "checked": int(finite.sum()),
         "outside": int(np.sum(scale[finite] > 1.0 + tolerance)),
+        "near_limit": int(np.sum(scale[finite] >= near)),
         "max_scale": float(scale[worst]),
         "speed": float(speed[keep][worst]),
     }

@@ -231,6 +231,27 @@ def test_quasi_steady_keeps_steady_samples_and_drops_transients():
     assert keep[1:19].all() and not keep[20:-1].any()
 
 
+def test_near_limit_counts_only_samples_that_test_the_envelope():
+    # A steady corner at constant speed: a_n = v^2 kappa, chosen as a share of the
+    # envelope's own lateral limit at that speed, no a_t (drag ignored: the lap's
+    # accelerations are what it measured, so a_t = 0 is a coasting corner).
+    env = envelopes.envelope("active")
+    n, v = 40, 30.0
+    limit = float(env.lateral_limit(v))
+    for share, near in ((0.95, n - 2), (0.5, 0)):
+        lap = {
+            "time": np.arange(n) * 0.05,
+            "vx": np.full(n, v),
+            "vy": np.zeros(n),
+            "ax": np.zeros(n),
+            "ay": np.full(n, share * limit),
+            "yaw_rate": np.full(n, share * limit / v),
+        }
+        check = qss.lap_outside_envelope(env, lap)
+        assert check["checked"] == n - 2  # the first and last samples are not
+        assert check["outside"] == 0 and check["near_limit"] == near, (share, check)
+
+
 _RESULTS = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "results"
 
 
@@ -274,7 +295,12 @@ def test_committed_laps_lie_inside_their_cars_envelopes(path):
                 "(python experiments/envelope_figure.py ships it)"
             )
     check = qss.lap_outside_envelope(env, tel)
-    # Not vacuous: at least 25 quasi-steady samples (1.25 s). The agents' laps are
-    # jerky: the active seed-2 lap keeps 41 of its 1,800 samples.
-    assert check["checked"] >= 25
+    # Not vacuous where it matters: at least 25 quasi-steady samples (1.25 s) at 90 %
+    # of the envelope or beyond. A sample far inside the envelope cannot show it too
+    # small; these can: a table 3 % too small would put them outside (a lap checked
+    # only on slow, gentle samples would pass whatever the table). The agents' laps
+    # are jerky (the jerk filter keeps 200-400 of their ~1,800 samples), but what the
+    # filter keeps is mostly at the limit: on 2026-12-21 the committed laps had 35
+    # (active seed 2) to 874 (classical active) such samples.
+    assert check["near_limit"] >= 25, check
     assert check["outside"] == 0, check
