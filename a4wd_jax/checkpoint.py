@@ -182,6 +182,27 @@ def load_checkpoint(path: Path, template) -> tuple:
     return jax.tree_util.tree_unflatten(treedef, leaves), meta
 
 
+def policy_from_state(path: Path, params_template, stats_template) -> tuple:
+    """(params, obs_stats, metadata) out of a whole-state checkpoint, by name: the
+    ``params/...`` and ``obs_stats/...`` leaves, onto the templates (no optimizer or
+    env state needed to read them).
+
+    Raises:
+      CheckpointError: as :func:`read_checkpoint`, or a key or array that does not
+        match the templates (the first such key is named).
+    """
+    stored, meta = read_checkpoint(path)
+    out = []
+    for field, template in (("params", params_template), ("obs_stats", stats_template)):
+        want = {f"{field}/{k}": v for k, v in named_leaves(template).items()}
+        have = {k: v for k, v in stored.items() if k.startswith(f"{field}/")}
+        _check_match(have, want, str(path))
+        leaves = [np.asarray(have[k]) for k in want]
+        treedef = jax.tree_util.tree_structure(template)
+        out.append(jax.tree_util.tree_unflatten(treedef, leaves))
+    return out[0], out[1], meta
+
+
 def read_legacy_meta(path: Path) -> dict:
     """The metadata (``checkpoint.json``) of a first-trainer checkpoint."""
     try:

@@ -13,7 +13,8 @@ and writes to ``--out`` (default ``RUN_DIR/evaluation``):
 
 Evaluation drives on one device, whatever the device count of training. Lap 0 is
 the unperturbed lap of the trainer's own evaluation
-(:meth:`a4wd_jax.train.Trainer.evaluate_policy`, the same compiled program), and the
+(:meth:`a4wd_jax.policy_eval.PolicyEvaluator.evaluate_policy`, the trainer's own
+program), and the
 summary's ``evaluation`` holds that evaluation's figures over the config's
 ``eval_laps`` deterministic laps from starts offset by up to ``eval_offset`` (1 mm)
 and its ``eval_sampled_laps`` sampled laps: ``lap_time_median`` (what a run's "best"
@@ -49,29 +50,29 @@ import sys
 from pathlib import Path
 
 import jax
-import numpy as np
 
-from a4wd_jax import baselines, cars, lap_results, rundir, train, xla_cache
+from a4wd_jax import baselines, cars, lap_results, rundir, xla_cache
 from a4wd_jax import checkpoint as ckpt
-from a4wd_jax import normalization as obs_norm
 from a4wd_jax.config import TrainConfig
 from a4wd_jax.env import make_env
+from a4wd_jax.policy_eval import PolicyEvaluator
 
 
 def load_config(run_dir: Path) -> TrainConfig:
     return rundir.RunDir(run_dir).config()
 
 
-def _templates(trainer):
-    """Shapes of the network's parameters and of the observation statistics."""
-    obs = jax.ShapeDtypeStruct((1, trainer.env.observation_size), np.float32)
-    params = jax.eval_shape(trainer.model.init, jax.random.PRNGKey(0), obs)
-    return params, obs_norm.init(trainer.env.observation_size)
-
-
-def _from_state_checkpoint(trainer, folder: Path):
+def _from_state_checkpoint(evaluator: PolicyEvaluator, path: Path):
     """(params, obs_stats, meta) from a whole-state checkpoint (either format)."""
-    ts, meta = rundir.load_checkpoint(folder, trainer.state_template())
+    if path.name == rundir.CHECKPOINT:
+        return ckpt.policy_from_state(path, *evaluator.templates())
+    # The first trainer's checkpoint keeps its leaves by position: only the whole
+    # training state's template places them, so this path alone builds a trainer
+    # (imported here, so that evaluating a policy needs no training code).
+    from a4wd_jax import train
+
+    trainer = train.Trainer(evaluator.config, devices=jax.devices()[:1])
+    ts, meta = rundir.load_checkpoint(path.parent, trainer.state_template())
     return ts.params, ts.obs_stats, meta
 
 
@@ -102,23 +103,23 @@ def resolve_checkpoint(run_dir: Path, checkpoint: str) -> tuple[Path, str]:
 
 
 def restore(run_dir: Path, checkpoint: str = "best"):
-    """(trainer, params, obs_stats, metadata, label) of a run's policy.
+    """(evaluator, params, obs_stats, metadata, label) of a run's policy.
 
-    Templates come from ``jax.eval_shape`` (shapes and dtypes only), so no env batch is
-    built or staggered.
+    The `PolicyEvaluator` of the run's config (one env, on one device: a run trained
+    on several devices is evaluated anywhere); templates come from
+    ``jax.eval_shape`` (shapes and dtypes only), so no env batch is built.
     """
     run_dir = Path(run_dir)
     config = load_config(run_dir)
-    # One device: evaluation drives a single env, so a run trained on several
-    # devices (or with an env count they divide) is evaluated anywhere.
-    trainer = train.Trainer(config, devices=jax.devices()[:1])
+    evaluator = PolicyEvaluator.for_config(config)
     path, label = resolve_checkpoint(run_dir, checkpoint)
     if path.name in (rundir.CHECKPOINT, rundir.LEGACY[0]):
-        params, stats, meta = _from_state_checkpoint(trainer, path.parent)
+        params, stats, meta = _from_state_checkpoint(evaluator, path)
     else:
-        params_t, stats_t = _templates(trainer)
-        params, stats, meta = ckpt.load_policy(path, params_t, stats_t, config)
-    return trainer, params, stats, meta, label
+        params, stats, meta = ckpt.load_policy(
+            path, *evaluator.templates(), evaluator.config
+        )
+    return evaluator, params, stats, meta, label
 
 
 def evaluate(
@@ -130,13 +131,13 @@ def evaluate(
     """Drive ``laps`` deterministic laps, write telemetry and summary; return it."""
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / rundir.EVALUATION
-    trainer, params, obs_stats, meta, label = restore(run_dir, checkpoint)
+    evaluator, params, obs_stats, meta, label = restore(run_dir, checkpoint)
     if not isinstance(meta, dict):
         meta = {}
     out.mkdir(parents=True, exist_ok=True)
     # Lap 0 and the figures over the offset and sampled laps: the program of the
     # trainer's evaluations, so a re-driven policy reads what training read.
-    robust = trainer.evaluate_policy(
+    robust = evaluator.evaluate_policy(
         params, obs_stats, env_steps=max(int(meta.get("env_steps", 0)), 0)
     )
     first, evaluation = lap_results.split_evaluation(robust["summary"])
@@ -145,17 +146,17 @@ def evaluate(
             out,
             0,
             {"telemetry": robust["telemetry"], "summary": first},
-            trainer.config.car,
+            evaluator.config.car,
         )
     ]
     for i in range(1, laps):
-        lap = trainer.evaluate(params, obs_stats, seed=i)
-        rows.append(lap_results.write_lap(out, i, lap, trainer.config.car))
+        lap = evaluator.evaluate(params, obs_stats, seed=i)
+        rows.append(lap_results.write_lap(out, i, lap, evaluator.config.car))
     summary = {
         "run_dir": str(run_dir),
         "checkpoint": label,
-        "car": trainer.config.car,
-        "track": trainer.config.track,
+        "car": evaluator.config.car,
+        "track": evaluator.config.track,
         "env_steps": int(meta.get("env_steps", -1)),
         "iteration": int(meta.get("iteration", -1)),
         "laps": rows,

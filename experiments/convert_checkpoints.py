@@ -40,7 +40,6 @@ import numpy as np
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import normalization as obs_norm
 from a4wd_jax.config import TrainConfig
-from a4wd_jax.evaluate import _templates
 from a4wd_jax.files import write_atomic
 from a4wd_jax.rundir import LATEST_POLICY
 from a4wd_jax.train import Trainer
@@ -54,7 +53,7 @@ def convert(run_dir: Path) -> Path:
     config = TrainConfig.from_json(json.dumps(data))
     meta = json.loads((run_dir / "checkpoint.json").read_text())
     trainer = Trainer(config)
-    params_t, _ = _templates(trainer)
+    params_t, _ = trainer.templates()
     leaves, treedef = jax.tree_util.tree_flatten(params_t)
     with np.load(run_dir / "checkpoint.npz") as z:
         stored = [z[f"leaf_{i:05d}"] for i in range(len(leaves))]

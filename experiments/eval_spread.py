@@ -4,12 +4,13 @@ A deterministic lap is chaotic in the simulator's last bits (an ulp-level change
 lidar turned two committed best policies from laps into crashes). The trainer's
 evaluation therefore drives ``eval_laps`` deterministic laps from standing starts
 offset laterally by up to ``eval_offset`` (1 mm) and ranks policies by their median
-(:meth:`a4wd_jax.train.Trainer.evaluate_policy`). This script drives ``--laps``
-(default 9) such laps of every committed campaign best policy and prints, per policy,
-the finished share, the median, the spread (max - min of finished laps) and the
-standard deviation; then, per K, the largest standard error of a K-lap median
-(``1.2533 sigma / sqrt(K)``, the median of a normal sample) over the policies, which
-is what the choice of K reads. Writes ``--out`` (JSON) with every lap.
+(:meth:`a4wd_jax.policy_eval.PolicyEvaluator.evaluate_policy`). This script drives
+``--laps`` (default 9) such laps of every committed campaign best policy and
+prints, per policy, the finished share, the median, the spread (max - min of
+finished laps) and the standard deviation; then, per K, the largest standard error
+of a K-lap median (``1.2533 sigma / sqrt(K)``, the median of a normal sample) over
+the policies, which is what the choice of K reads. Writes ``--out`` (JSON) with
+every lap.
 """
 
 from __future__ import annotations
@@ -22,20 +23,20 @@ import statistics
 import time
 from pathlib import Path
 
-import jax
-
-from a4wd_jax import evaluate, train, xla_cache
+from a4wd_jax import evaluate, xla_cache
+from a4wd_jax.policy_eval import PolicyEvaluator
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def spread(run_dir: Path, laps: int, offset: float) -> dict:
-    trainer, params, stats, meta, label = evaluate.restore(run_dir, "best")
+    evaluator, params, stats, meta, label = evaluate.restore(run_dir, "best")
     config = dataclasses.replace(
-        trainer.config, eval_laps=laps, eval_offset=offset, eval_sampled_laps=0
+        evaluator.config, eval_laps=laps, eval_offset=offset, eval_sampled_laps=0
     )
-    trainer = train.Trainer(config, devices=jax.devices()[:1])
-    s = trainer.evaluate_policy(params, stats, env_steps=int(meta.get("env_steps", 0)))
+    evaluator = PolicyEvaluator.for_config(config)
+    steps = int(meta.get("env_steps", 0))
+    s = evaluator.evaluate_policy(params, stats, env_steps=steps)
     s = s["summary"]
     times = [lap["lap_time"] for lap in s["laps"] if lap["finished"]]
     return {

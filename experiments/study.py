@@ -508,6 +508,7 @@ EVAL_CODE = (
     "dynamics.py",
     "env.py",
     "evaluate.py",
+    "policy_eval.py",
     "lap_results.py",
     "lidar.py",
     "networks.py",

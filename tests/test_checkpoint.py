@@ -148,8 +148,8 @@ def test_best_lap_policy_follows_the_fastest_median_lap(tmp_path, monkeypatch):
     # evaluate's default reads that policy (the 4th parameters: 4 x the initial).
     path, label = evaluate.resolve_checkpoint(tmp_path, "best")
     assert (path.name, label) == (rundir.BEST_POLICY, "best")
-    _, stats_t = evaluate._templates(trainer)
-    params_t, _ = evaluate._templates(trainer)
+    _, stats_t = trainer.templates()
+    params_t, _ = trainer.templates()
     p, _, _ = ckpt.load_policy(path, params_t, stats_t, config)
     np.testing.assert_allclose(
         p["params"]["trunk_0"]["kernel"],

@@ -34,6 +34,7 @@ HIGHER = {
     "checkpoint",
     "rundir",
     "ppo",
+    "policy_eval",
     "train",
     "evaluate",
     "analysis",
