@@ -469,7 +469,14 @@ def _device_put_replicated(x, devices):
 
 
 @pytest.mark.slow
-def test_brax_ppo_trains_on_the_env(monkeypatch):
+def test_brax_ppo_learns_to_drive_the_env(monkeypatch):
+    """brax's own PPO learns something easy on the env: to drive forward. The passive
+    car from a standing start, 100-step (5 s) episodes: an untrained policy's
+    zero-mean actions roll nowhere and pay Eq. 2's penalty (-4.8 at seed 0); one
+    that presses the pedal earns Eq. 1's progress, a metre per metre (48.8 after
+    10,240 steps on 2026-12-21). More than 20 above the start is learning, not noise:
+    the untrained policy's reward cannot exceed the penalty-free progress of a car
+    that barely moves."""
     import functools
 
     monkeypatch.setattr(
@@ -479,27 +486,33 @@ def test_brax_ppo_trains_on_the_env(monkeypatch):
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    env = E.make_env(time_limit=math.inf)
+    env = E.make_env(car="passive", time_limit=math.inf)
     make_networks = functools.partial(
         ppo_networks.make_ppo_networks,
         policy_hidden_layer_sizes=(16,),
         value_hidden_layer_sizes=(16,),
     )
-    _, params, metrics = ppo.train(
+    seen = []
+    _, params, _ = ppo.train(
         environment=env,
-        num_timesteps=2000,
+        num_timesteps=10_240,
         episode_length=100,
-        num_envs=8,
-        batch_size=8,
-        num_minibatches=2,
+        num_envs=32,
+        batch_size=32,
+        num_minibatches=4,
         unroll_length=10,
-        num_updates_per_batch=1,
+        num_updates_per_batch=2,
         network_factory=make_networks,
+        learning_rate=3e-3,
+        entropy_cost=1e-3,
         num_evals=2,
-        num_eval_envs=8,
+        num_eval_envs=16,
         seed=0,
+        progress_fn=lambda step, m: seen.append(float(m["eval/episode_reward"])),
     )
-    assert np.isfinite(float(metrics["eval/episode_reward"]))
+    assert len(seen) == 2 and all(np.isfinite(seen)), seen
+    assert seen[0] < 0.0  # standing still pays the action penalty
+    assert seen[-1] > seen[0] + 20.0, seen
     leaves = jax.tree_util.tree_leaves(params)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
 
