@@ -3,7 +3,7 @@
     python experiments/references_table.py [--write]
 
 For each car (active, fixed split, passive) on brondehach: the QSS standing-start and
-flying laps on the race line (a4wd_jax.references, the shipped envelopes), the
+flying laps on the race line (a4wd_jax.qss on the shipped envelopes), the
 classical controller's standing-start lap (``python -m a4wd_jax.evaluate
 --controller classical --car CAR``, telemetry and summary kept in
 ``experiments/results/classical/CAR``), its ratio to the QSS lap, top speed, peak
