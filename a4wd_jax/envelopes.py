@@ -37,10 +37,10 @@ more than at ``a_t >= 0``, which the first version used); the diagram at each
 speed spans ``0 <= a_y <= a_y,max(v)`` (the car is symmetric: ``a_x`` limits at
 ``-a_y`` are those at ``a_y``).
 
-`envelope(name)` computes a car's envelope once and caches it (memory, then
-``$A4WD_CACHE``, then the tables shipped in ``a4wd_jax/data``); `hold` drives the
-model at a trim point to check that it holds. The QSS lap built on it is
-`a4wd_jax.qss`'s.
+`envelope(name)` computes a car's envelope once and caches it (looked up in
+memory, then in the tables shipped in ``a4wd_jax/data``, then in ``$A4WD_CACHE``);
+`hold` drives the model at a trim point to check that it holds. The QSS lap built
+on it is `a4wd_jax.qss`'s.
 """
 
 from __future__ import annotations
@@ -800,6 +800,7 @@ def envelope(
     ``name`` is a car kind (its parameters ``params``, default `cars.make`'s) or a
     `cars.Car`, whose parameters are used as they are.
     """
+    explicit = params is not None or isinstance(name, cars.Car)
     name, params = cars.name_and_params(name, params)
     speeds = speed_grid(name, params) if speeds is None else speeds
     speeds = tuple(float(v) for v in speeds)  # the key's spelling of the grid
@@ -812,7 +813,8 @@ def envelope(
         env = _load_envelope(name, found[0])
     else:
         reuse = _reusable_envelope(name, params, n_lateral, speeds) if disk else None
-        env = compute_envelope(name, speeds, n_lateral, params, reuse=reuse)
+        own = params if explicit else None  # None: the kind's cached trim problem
+        env = compute_envelope(name, speeds, n_lateral, own, reuse=reuse)
         if disk:
             save_envelope(env, cache_dir() / file)
     _MEMORY[key] = env

@@ -1,10 +1,13 @@
 """How the package writes files: atomically, and JSON strictly (no NaN).
 
-Every file a run or an evaluation writes goes through `write_atomic` (a temporary
-file beside the target, flushed and fsynced, then renamed over it, the rename made
-durable too), so a crash at any moment leaves either the previous complete file or
-the new one. `json_safe` turns numpy values and non-finite floats into what strict
-JSON holds (NaN and inf become null).
+The files that a crash must not tear (checkpoints, policy exports, ``config.json``,
+``run.json``, an evaluation's ``summary.json``) go through `write_atomic` (a
+temporary file beside the target, flushed and fsynced, then renamed over it, the
+rename made durable too), so a crash at any moment leaves either the previous
+complete file or the new one. Logs that only grow (``metrics.csv``,
+``evals/summary.jsonl``) are appended to and trimmed back to the checkpoint on
+resume (`a4wd_jax.rundir`). `json_safe` turns numpy values and non-finite floats
+into what strict JSON holds (NaN and inf become null).
 """
 
 from __future__ import annotations

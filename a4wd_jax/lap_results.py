@@ -7,10 +7,11 @@
   laps (deterministic laps from lateral offsets, then sampled ones) and what "best"
   ranks (the median deterministic lap);
 * `write_lap`, `write_summary`: an evaluation folder's ``lap_<i>.npz`` (telemetry
-  with the car kind's name) and ``summary.json``, each written atomically.
+  with the car kind's name) and ``summary.json`` (written atomically).
 
-numpy only, on top of `a4wd_jax.analysis` (the telemetry library) and
-`a4wd_jax.track`; the trainer's evaluations and the evaluate CLI both use it.
+numpy, on top of `a4wd_jax.analysis` (the telemetry library) and `a4wd_jax.track`
+(for the turns): usable from the environment layer up (the trainer's evaluations
+and the evaluate CLI use it), not from physics or geometry.
 """
 
 from __future__ import annotations

@@ -164,8 +164,8 @@ class PolicyEvaluator:
 
         Returns:
           {"telemetry": the unperturbed deterministic lap's (numpy), "summary": that
-          lap's :func:`episode_result` summary plus the robust figures of
-          :func:`evaluation_summary`}.
+          lap's :func:`a4wd_jax.lap_results.episode_result` summary plus the robust
+          figures of :func:`a4wd_jax.lap_results.evaluation_summary`}.
         """
         cap = ppo.std_cap(jnp.asarray(env_steps, jnp.float32), self.config)
         out = self._eval_policy(params, obs_stats, cap, jax.random.PRNGKey(seed))

@@ -49,7 +49,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from a4wd_jax import analysis as an  # noqa: E402
-from a4wd_jax import cars, plots, qss, raceline, xla_cache  # noqa: E402
+from a4wd_jax import cars, plots, qss, raceline, rundir, xla_cache  # noqa: E402
 from a4wd_jax import track as trk  # noqa: E402
 from a4wd_jax.files import json_safe  # noqa: E402
 
@@ -92,16 +92,16 @@ def _latest_lap(run_dir: Path) -> Path:
     deterministic evaluation lap of training (``evals/summary.jsonl``); else the
     latest evaluation lap.
     """
-    for own in (run_dir / "evaluation", run_dir / "evaluation" / "best"):
+    for own in (run_dir / rundir.EVALUATION, run_dir / rundir.EVALUATION / "best"):
         if (own / "lap_0.npz").exists():
             return own / "lap_0.npz"
-    laps = sorted((run_dir / "evals").glob("step_*.npz"))
+    laps = sorted((run_dir / rundir.EVALS).glob("step_*.npz"))
     if not laps:
         raise FileNotFoundError(
             f"{run_dir}: no evaluation/lap_0.npz, evaluation/best/lap_0.npz or "
             f"evals/step_*.npz; run python -m a4wd_jax.evaluate {run_dir} first"
         )
-    summary = run_dir / "evals" / "summary.jsonl"
+    summary = run_dir / rundir.SUMMARY
     if summary.exists():
         finished = [
             rec
@@ -110,7 +110,7 @@ def _latest_lap(run_dir: Path) -> Path:
         ]
         if finished:
             best = min(finished, key=lambda rec: rec["lap_time"])
-            path = run_dir / "evals" / f"step_{int(best['env_steps']):012d}.npz"
+            path = run_dir / rundir.EVALS / f"step_{int(best['env_steps']):012d}.npz"
             if path.exists():
                 return path
     return laps[-1]
@@ -127,7 +127,7 @@ def load_source(spec: str, track: str = "brondehach", label: str | None = None):
     """A :class:`Source` from a run directory or a telemetry ``.npz``."""
     path = Path(spec)
     if path.is_dir():
-        cfg = json.loads((path / "config.json").read_text())
+        cfg = json.loads((path / rundir.CONFIG).read_text())
         lap = _latest_lap(path)
         # An older lap file records no car: the run's config names it.
         tel, car = an.load_telemetry(lap, fallback=cfg["car"])
@@ -142,7 +142,7 @@ def load_source(spec: str, track: str = "brondehach", label: str | None = None):
             track=trk.load(cfg["track"]),
             car=car,
             run_dir=path,
-            metrics=_read_metrics(path / "metrics.csv"),
+            metrics=_read_metrics(path / rundir.METRICS),
         )
     if not path.exists():
         raise FileNotFoundError(f"{spec}: neither a run directory nor a .npz file")
@@ -556,7 +556,11 @@ def write_report(
         for i, spec in enumerate(specs)
     ]
     first = Path(specs[0])
-    out = Path(out) if out else (first if first.is_dir() else first.parent) / "analysis"
+    out = (
+        Path(out)
+        if out
+        else (first if first.is_dir() else first.parent) / rundir.ANALYSIS
+    )
     out.mkdir(parents=True, exist_ok=True)
     turns = _turns(sources[0])
     results = []

@@ -491,7 +491,9 @@ def check_best_files(run_dir: Path) -> None:
         if (Path(run_dir) / name).exists():
             meta = ckpt.policy_meta(Path(run_dir) / name)
             if not isinstance(meta.get("env_steps"), int):
-                raise ckpt.CheckpointError(f"{run_dir / name}: no env_steps record")
+                raise ckpt.CheckpointError(
+                    f"{Path(run_dir) / name}: no env_steps record"
+                )
 
 
 def best_for_resume(run_dir: Path, env_steps: int) -> float:

@@ -307,7 +307,7 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
         )
     if jax.process_index() == 0:
         analysis.save_telemetry(
-            run_dir / "evals" / f"step_{steps:012d}.npz",
+            run_dir / rundir.EVALS / f"step_{steps:012d}.npz",
             lap["telemetry"],
             trainer.config.car,
         )
@@ -331,7 +331,7 @@ def restore(trainer: Trainer, run: rundir.RunDir, command=None):
     files. Then the resume is recorded in ``run.json``, the logs are trimmed back to
     the checkpoint, ``policy.msgpack`` is rewritten from it (a crash between the
     checkpoint and its export leaves an older export) and the best-lap policy is
-    made to belong to the checkpoint's past (:func:`best_for_resume`).
+    made to belong to the checkpoint's past (:func:`a4wd_jax.rundir.best_for_resume`).
 
     Returns:
       (state, the evaluation columns of the latest evaluation before the
