@@ -42,16 +42,18 @@ import sys
 import time
 from pathlib import Path
 
+from a4wd_jax import rundir  # the run directory's file names
+
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "runs" / "study"
 RESULTS = REPO / "experiments" / "results"
 KEEP = (
-    "config.json",
-    "metrics.csv",
-    "evals/summary.jsonl",
-    "best_policy.msgpack",
-    "policy.msgpack",
-    "chunks.jsonl",
+    rundir.CONFIG,
+    rundir.METRICS,
+    rundir.SUMMARY,
+    rundir.BEST_POLICY,
+    rundir.LATEST_POLICY,
+    "chunks.jsonl",  # this script's own record of each chunk
 )
 DISTS = ("clipped_gaussian", "tanh_gaussian", "beta")
 
@@ -140,7 +142,7 @@ def levers_runs(budget: int, options=None) -> list[Run]:
 
 # What a run that is not complete also exports, so that another machine (a later
 # session) resumes it: the checkpoint and the files a resume reads besides KEEP.
-RESUME = ("run.json", "checkpoint.msgpack", "best_policy.checkpoint.msgpack")
+RESUME = (rundir.RUN, rundir.CHECKPOINT, rundir.BEST_AT_CHECKPOINT)
 
 
 def export(run: Run, complete: bool = False) -> Path:
@@ -190,7 +192,7 @@ def exported_steps(run: Run) -> int:
     a run whose export already reaches its budget is complete and is not trained
     again.
     """
-    path = RESULTS / run.stage / run.name / "metrics.csv"
+    path = RESULTS / run.stage / run.name / rundir.METRICS
     try:
         rows = list(csv.DictReader(path.read_text().splitlines()))
     except OSError:
@@ -216,7 +218,7 @@ def train_run(run: Run, deadline: float) -> bool:
         # Stopped before its first checkpoint: nothing to continue, start afresh.
         shutil.rmtree(run_dir)
     if resume:
-        saved = cfg.TrainConfig.from_json((run_dir / "config.json").read_text())
+        saved = cfg.TrainConfig.from_json((run_dir / rundir.CONFIG).read_text())
         if saved != config:
             raise SystemExit(f"{run_dir}: its config.json differs from the study's")
         if steps_done(run_dir) >= config.total_steps:
@@ -295,14 +297,14 @@ def machine() -> dict:
 
 
 def _evals(run_dir: Path) -> list[dict]:
-    path = run_dir / "evals" / "summary.jsonl"
+    path = run_dir / rundir.SUMMARY
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _metrics(run_dir: Path) -> list[dict]:
-    path = run_dir / "metrics.csv"
+    path = run_dir / rundir.METRICS
     if not path.exists():
         return []
     with open(path, newline="") as f:
@@ -320,7 +322,7 @@ def _num(x) -> float:
 def run_summary(run_dir: Path) -> dict:
     """The numbers of one run that RESULTS.md reports."""
     evals, rows = _evals(run_dir), _metrics(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
+    config = json.loads((run_dir / rundir.CONFIG).read_text())
     steps = int(rows[-1]["env_steps"]) if rows else 0
     finished = [e for e in evals if e.get("finished")]
     best = min(finished, key=lambda e: e["lap_time"]) if finished else None
@@ -525,7 +527,7 @@ def eval_key(export_dir: Path, policy: Path) -> str:
     """SHA-256 over the policy file, the run's config.json and :data:`EVAL_CODE`."""
     h = hashlib.sha256()
     package = REPO / "a4wd_jax"
-    for path in (policy, export_dir / "config.json", *(package / f for f in EVAL_CODE)):
+    for path in (policy, export_dir / rundir.CONFIG, *(package / f for f in EVAL_CODE)):
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
 
@@ -544,7 +546,7 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     policy = export_dir / (BEST_POLICY if which == "best" else LATEST_POLICY)
     if not policy.exists():
         return None
-    out, key = export_dir / "evaluation" / which, eval_key(export_dir, policy)
+    out, key = export_dir / rundir.EVALUATION / which, eval_key(export_dir, policy)
     cached = out / "summary.json"
     if cached.exists() and (out / "lap_0.npz").exists():
         summary = json.loads(cached.read_text())
@@ -574,7 +576,7 @@ def lap_analysis(export_dir: Path, which: str = "best") -> dict | None:
     summary = policy_lap(export_dir, which)
     if summary is None or not summary["laps"][0]["finished"]:
         return None
-    tel, _ = an.load_telemetry(export_dir / "evaluation" / which / "lap_0.npz")
+    tel, _ = an.load_telemetry(export_dir / rundir.EVALUATION / which / "lap_0.npz")
     track = trk.to_numpy(trk.load(summary["track"]))
     length = float(track["length"])
     turns = an.turns_for(summary["track"], track["curvature"], length)
@@ -1102,7 +1104,7 @@ def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
     for car, rs in ev.by_car.items():
         laps = []
         for r in rs:
-            path = r["dir"] / "evaluation" / "best" / "lap_0.npz"
+            path = r["dir"] / rundir.EVALUATION / "best" / "lap_0.npz"
             if _finished(r.get("best_now")) and path.exists():
                 laps.append((r["best_now"]["lap_time"], r["seed"], path))
         if laps:
@@ -1210,7 +1212,7 @@ def lever_summary(run_dir: Path) -> dict:
     """One levers run: its best median deterministic lap and what RESULTS.md §4
     reports beside it."""
     evals, rows = _evals(run_dir), _metrics(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
+    config = json.loads((run_dir / rundir.CONFIG).read_text())
     medians = [e for e in evals if _num(e.get("lap_time_median")) < math.inf]
     best = min(medians, key=lambda e: e["lap_time_median"]) if medians else None
     last = rows[-1] if rows else {}
