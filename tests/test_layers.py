@@ -47,9 +47,11 @@ HIGHER = {
 }
 
 
-def _imports(path: Path) -> set[str]:
+def _imports(path: Path, top_only: bool = False) -> set[str]:
+    """The modules ``path`` imports: anywhere, or (``top_only``) at its top level."""
+    tree = ast.parse(path.read_text())
     names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in tree.body if top_only else ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module:
@@ -92,14 +94,7 @@ def test_importing_physics_loads_no_learning_library():
 
 def _module_level_imports(path: Path) -> set[str]:
     """The package modules that ``path`` imports at its top level (not in functions)."""
-    names = set()
-    for node in ast.parse(path.read_text()).body:
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-            if node.module == "a4wd_jax":
-                names.update(f"a4wd_jax.{alias.name}" for alias in node.names)
+    names = _imports(path, top_only=True)
     return {n.split(".")[1] for n in names if n.startswith("a4wd_jax.")}
 
 
