@@ -61,6 +61,7 @@ How it is made fast (the scan runs once per agent step for thousands of cars):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -75,8 +76,52 @@ RAY_ANGLES = np.linspace(-math.pi / 2.0, math.pi / 2.0, N_RAYS)  # [rad] from ya
 MAX_RANGE = 300.0  # [m] cap of every ray
 WINDOW = 448  # [-] half width in samples of the edges a ray can meet (module doc, 2.)
 NEAR = 2  # [-] chunks to either side of the car's in the fast pass (module doc, 4.)
+_GROUP = 8  # [-] samples per reference point of the far table (`_far_bound`)
 _BOX_MARGIN = 1e-3  # [m] box inflation against float32 rounding
 _FAR = 1e30  # [m] stands for 'no entry' (finite, so that index bits survive)
+
+
+@dataclasses.dataclass(frozen=True)
+class Tables:
+    """What a scan needs of the track alone (module doc, 1. and 4.): the edge
+    polylines, their chunks with their boxes, and the table of `_far_bound`.
+
+    Built once per scan call (`scan_batch`, `scan_checked`) and read by every
+    pass and every round of the patch loops. (Built once per track outside the
+    program instead, they differ from these in the last bit of some coordinates:
+    XLA's CPU backend contracts products and sums into fused multiply-adds
+    depending on the program around them, and the committed laps were driven with
+    tables built inside the program.)
+    """
+
+    xl: jax.Array  # [m] left edge x at the samples, [N] (`track.edges`)
+    yl: jax.Array
+    xr: jax.Array  # [m] right edge x, [N]
+    yr: jax.Array
+    vx: jax.Array  # [m] chunk vertices x, [2, n_chunks, chunk + 1] (`_edge_chunks`)
+    vy: jax.Array
+    box: jax.Array  # [2, n_chunks, 8] chunk boxes (`_edge_chunks`)
+    far_x: jax.Array  # [m] reference points of `_far_table`, [groups]
+    far_y: jax.Array
+    far_dist: jax.Array  # [m] their distance to the nearest far box, [groups]
+    window: int = dataclasses.field(default=WINDOW, metadata=dict(static=True))
+    chunk: int = dataclasses.field(default=32, metadata=dict(static=True))
+    near: int = dataclasses.field(default=NEAR, metadata=dict(static=True))
+
+
+_TABLE_ARRAYS = [f.name for f in dataclasses.fields(Tables)][:10]
+jax.tree_util.register_dataclass(
+    Tables, data_fields=_TABLE_ARRAYS, meta_fields=["window", "chunk", "near"]
+)
+
+
+def tables(track: Track, window: int = WINDOW, chunk: int = 32, near: int = NEAR):
+    """The `Tables` of ``track`` for a scan with these static parameters."""
+    vx, vy, box = _edge_chunks(track, chunk)
+    far_x, far_y, far_dist = _far_table(track, box, window, chunk, near, _GROUP)
+    return Tables(
+        *edges(track), vx, vy, box, far_x, far_y, far_dist, window, chunk, near
+    )
 
 
 def _edge_chunks(track: Track, chunk: int):
@@ -340,10 +385,11 @@ def _chunk_hits(track, vx, vy, x, y, rx, ry, edge, cid, i0, window, chunk, mask=
     return t.min(axis=(1, 2))
 
 
-def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
+def _box_rays(track, tab, x, y, c, s, s_hint, window, chunk, candidates):
     """The box method (module doc, 3.) for rays [R] of directions (c, s) from a point:
-    (distance capped at 300, whether certified exact), each [R]."""
-    vx, vy, box = _edge_chunks(track, chunk)
+    (distance capped at 300, whether certified exact), each [R]. ``tab``: the
+    track's `Tables`."""
+    vx, vy, box = tab.vx, tab.vy, tab.box
     i0 = _sample_index(track, s_hint)
     ids = _window_chunks(i0, window, chunk, track.n)
     x = jnp.asarray(x, jnp.float32)
@@ -364,11 +410,11 @@ def _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates):
     return dist, (dist <= next_entry) | (next_entry >= MAX_RANGE)
 
 
-def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
+def _fast_rays(track, tab, x, y, c, s, s_hint, window, chunk, near):
     """The fast pass (module doc, 4.) for rays [R] of directions (c, s) [R] from one
-    point (`_directions`): (distance capped
-    at 300, whether certified equal to the box method's window answer), each [R]."""
-    vx, vy, box = _edge_chunks(track, chunk)
+    point (`_directions`): (distance capped at 300, whether certified equal to the
+    box method's window answer), each [R]. ``tab``: the track's `Tables`."""
+    vx, vy, box = tab.vx, tab.vy, tab.box
     i0 = _sample_index(track, s_hint)
     ids, far = _split_window(i0, window, chunk, near, track.n)
     x = jnp.asarray(x, jnp.float32)
@@ -386,19 +432,17 @@ def _fast_rays(track, x, y, c, s, s_hint, window, chunk, near):
     dist = jnp.minimum(t, MAX_RANGE)
     bound = _untag(second)[1]
     if far is not None:  # nothing in the rest of the window is nearer than its boxes
-        bound = jnp.minimum(
-            bound, _far_bound(track, box, x, y, i0, window, chunk, near)
-        )
+        bound = jnp.minimum(bound, _far_bound(tab, x, y, i0))
     return dist, (dist <= bound) | (bound >= MAX_RANGE)
 
 
-def _far_bound(track, box, x, y, i0, window, chunk, near, group: int = 8):
+def _far_bound(tab, x, y, i0):
     """A lower bound on the distance from the point to the boxes of the window's
-    chunks beyond the ``near`` ones: the table of `_far_table` at the car's group of
-    ``group`` samples, less the car's distance from that group's reference point
-    (the triangle inequality, so it holds wherever the car is)."""
-    rx, ry, dist = _far_table(track, box, window, chunk, near, group)
-    g = i0 // group
+    chunks beyond the ``near`` ones: the table of `_far_table` (in ``tab``) at the
+    car's group of `_GROUP` samples, less the car's distance from that group's
+    reference point (the triangle inequality, so it holds wherever the car is)."""
+    rx, ry, dist = tab.far_x, tab.far_y, tab.far_dist
+    g = i0 // _GROUP
     return dist[g] - jnp.sqrt((x - rx[g]) ** 2 + (y - ry[g]) ** 2)
 
 
@@ -429,11 +473,12 @@ def _far_table(track, box, window, chunk, near, group):
     return rx, ry, jnp.sqrt(d2.min(axis=(1, 2)))
 
 
-def _brute_rays(track, x, y, c, s, s_hint, window):
+def _brute_rays(track, x, y, c, s, s_hint, window, edge=None):
     """Nearest crossing with every edge segment within ``window`` of the car's sample
-    (the scan's definition, no shortcut), capped at 300: [R]."""
+    (the scan's definition, no shortcut), capped at 300: [R]. ``edge``: the track's
+    (xl, yl, xr, yr) where already computed (default `track.edges`)."""
     n = track.n
-    xl, yl, xr, yr = edges(track)
+    xl, yl, xr, yr = edges(track) if edge is None else edge
     if 2 * window + 1 >= n:
         j = jnp.arange(n, dtype=jnp.int32)
     else:
@@ -475,7 +520,8 @@ def scan_checked(
         (dist, exact): [17] float32 distances [m], capped at 300, and [17] bools.
     """
     c, s = _directions(yaw, jnp.asarray(RAY_ANGLES, jnp.float32))
-    return _box_rays(track, x, y, c, s, s_hint, window, chunk, candidates)
+    tab = tables(track, window, chunk, NEAR)
+    return _box_rays(track, tab, x, y, c, s, s_hint, window, chunk, candidates)
 
 
 def _prefix_count(v, block: int = 32):
@@ -566,21 +612,22 @@ def scan_batch(
     if angles is None:
         angles = jnp.asarray(RAY_ANGLES, jnp.float32)
     c, s = _directions(yaw, angles)  # [N, 17] each
-    dist, ok = jax.vmap(_fast_rays, in_axes=(None, 0, 0, 0, 0, 0, None, None, None))(
-        track, x, y, c, s, s_hint, window, chunk, near
-    )
+    tab = tables(track, window, chunk, near)  # once for every pass and round
+    fast = jax.vmap(_fast_rays, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None))
+    dist, ok = fast(track, tab, x, y, c, s, s_hint, window, chunk, near)
     # Per ray, for the passes that redo rays.
     per_ray = [jnp.repeat(a, N_RAYS) for a in (x, y)]
     per_ray += [c.reshape(-1), s.reshape(-1), jnp.repeat(s_hint, N_RAYS)]
 
     def box_fn(px, py, pc, ps, sh):
         d, k = _box_rays(
-            track, px, py, pc[None], ps[None], sh, window, chunk, candidates
+            track, tab, px, py, pc[None], ps[None], sh, window, chunk, candidates
         )
         return d[0], k[0]
 
     def brute_fn(px, py, pc, ps, sh):
-        d = _brute_rays(track, px, py, pc[None], ps[None], sh, window)
+        edge = (tab.xl, tab.yl, tab.xr, tab.yr)
+        d = _brute_rays(track, px, py, pc[None], ps[None], sh, window, edge)
         return d[0], jnp.bool_(True)
 
     flat = dist.reshape(-1)

@@ -1,46 +1,16 @@
-"""Throughput side by side: this checkout, the pre-issue commit, TORCS, brax.
+"""Throughput under a fixed protocol: this checkout, its predecessors, TORCS, brax, SB3.
 
-``python experiments/bench/run.py`` measures, in one invocation on this machine, and
-prints one table (also written to ``experiments/bench/RESULTS.md`` and
-``experiments/bench/RESULTS.json`` with the CPU model, core count, load averages and
-package versions):
-
-* env agent steps/s at 1, 64, 512, 2048 and 8192 envs (the first ``--cars``; the
-  others at 2048): the jitted
-  ``lax.scan`` of agent steps of the auto-resetting batched env (``wrappers.wrap``),
-  random starts, uniform random actions in [-1, 1]; and, at 2048 envs, the physics
-  alone (25 ``dynamics.step`` per agent step), the lidar alone (one scan per car at the
-  random start poses), the resets alone (a whole batch of random-start resets), and
-  the memory per env (the env state and the compiled step's temporaries);
-* the same at 2048 envs for ``--baseline`` (the commit before the throughput issue),
-  checked out as a git worktree, each measurement in its own process, so that
-  "x baseline" is a ratio from one run;
-* TORCS, where installed (``apt-get install torcs``): ``torcs -r`` races of its robot
-  ``bt`` driving car7-trb1 on brondehach without graphics, one process and one per
-  core at once; an agent step of TORCS is 25 of its 500 Hz physics steps (0.05 s);
-  and ours as one process per core, each pinned to its core with one XLA thread;
-* training env steps/s of the ``cpu`` and ``paper`` presets at 2048 envs: the
-  compiled iteration alone, and end to end (``python -m a4wd_jax.train`` for
-  ``--train-steps`` env steps, compilation, evaluation laps and checkpoints included),
-  for this checkout and the baseline;
-* brax's ``ppo.train`` doing the ``paper`` preset's work on the same env;
-* Stable-Baselines3's PPO (where ``torch`` and ``stable_baselines3`` are installed:
-  the ``bench`` extra) training the ``paper`` preset's env with its settings and
-  network through ``a4wd_jax.sb3`` (PyTorch CPU, threads = cores, ``--sb3-envs`` envs,
-  the paper's 24), and our ``paper`` preset's compiled iteration at the same layout;
-  these two, like the training rows, run the policy's actions from the preset's
-  standing starts, not the env rows' protocol;
-* the float32 matmul reference (the best GFLOP/s of square products, n = 512 to
-  4096) and each preset's network GFLOP/s in its compiled iteration (env steps/s
-  times `network_flops`, an analytic count of the dense layers' FLOPs per env
-  step), as a fraction of it.
-
-The protocol is fixed (random starts, uniform random actions, auto-reset included);
-timings are the best of ``--repeats`` calls after a compiling warm-up (the lidar
-alone and the resets alone, a few ms each: of ``SHORT_CALLS`` calls in a row), except
-the training iteration's: the mean of ``LOOP_ITERATIONS`` consecutive iterations of
-staggered envs (one iteration's cost varies with the episodes' phases). Run it in a
-quiet window: the load averages are recorded before and after every measurement.
+``python experiments/bench/run.py`` runs the protocol of ``experiments/bench/README.md``
+on this machine and writes ``experiments/bench/RESULTS.md`` and ``RESULTS.json`` (every
+measurement with its load averages, the machine, the package versions, and the
+history of earlier runs, each tagged with the machine it ran on). Every measurement
+runs in a fresh process (``bench_measures.py``) with ``PYTHONPATH`` at the checkout
+being measured: this one, ``--baseline`` (the commit before the throughput issue) or
+``--reference`` (the commit before the compile-time work of issue 24), each checked
+out as a git worktree. What meets or misses a target is measured ``--repeats`` times,
+alternating the contenders within each repeat, and reported as min / median / max;
+a target counts as met on the median only. ``--only KIND [--set key=value ...]`` runs
+one measurement in this process and prints it (no files written).
 """
 
 from __future__ import annotations
@@ -49,7 +19,7 @@ import argparse
 import json
 import os
 import platform
-import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -58,306 +28,93 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = Path(__file__).resolve().parent
-sys.path.insert(0, str(BENCH))  # the other bench scripts' helpers
-from dynamics import cpu_name  # noqa: E402  experiments/bench/dynamics.py
+sys.path.insert(0, str(BENCH))
+import bench_measures as bm  # noqa: E402  experiments/bench/bench_measures.py
+import bench_torcs  # noqa: E402  experiments/bench/bench_torcs.py
 
-BASELINE = "6801fbf"  # the last commit before the throughput issue was filed
-SUBSTEPS = 25  # physics steps per agent step (0.05 s at 500 Hz)
-# Env steps of the end-to-end training runs: the cpu preset (65,536 per iteration at
-# 2048 envs) for about a minute; the paper preset (49,152 per iteration) for 5.
-TRAIN_STEPS = {"cpu": 1_048_576, "paper": 245_760}
+BASELINE = "6801fbf"  # the last commit before the throughput issue
+REFERENCE = "44e409f"  # the last commit before issue 24's compile-time work
+# Env steps of the end-to-end training runs (the cpu preset: 16 iterations at 2048
+# envs, two evaluations included).
+E2E_STEPS = 1_048_576
 # Consecutive compiled iterations averaged per preset (paper: ~40 s each here).
 LOOP_ITERATIONS = {"cpu": 8, "paper": 2}
-# Calls per timing of the lidar alone and the resets alone (each call a few ms).
-SHORT_CALLS = 10
-
-
-# -- measurements, each run in a fresh process (``--worker``) -------------------------
-# They use only the API that both this checkout and the baseline have.
-
-
-def _best_of(fn, *args, repeats: int, calls: int = 1) -> float:
-    from env import best_of  # experiments/bench/env.py
-
-    return best_of(fn, *args, repeats=repeats, calls=calls)
-
-
-def measure_env(car: str, envs: int, steps: int, repeats: int) -> dict:
-    """Agent steps/s of the auto-resetting batched env with uniform random actions."""
-    import jax
-
-    from a4wd_jax import make_env, wrappers
-
-    env = wrappers.wrap(make_env(car, start="random"), envs)
-
-    @jax.jit
-    def run(state, key):
-        def body(s, k):
-            a = jax.random.uniform(k, (envs, env.action_size), minval=-1, maxval=1)
-            return env.step(s, a), None
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[0]
-
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    dt = _best_of(run, state, jax.random.PRNGKey(1), repeats=repeats)
-    out = {"agent_steps_per_s": envs * steps / dt}
-    leaves = jax.tree_util.tree_leaves(state)
-    out["state_bytes_per_env"] = sum(x.nbytes for x in leaves) / envs
-    step = jax.jit(env.step)
-    a = jax.numpy.zeros((envs, env.action_size))
-    mem = step.lower(state, a).compile().memory_analysis()
-    if mem is not None:
-        out["step_temp_bytes_per_env"] = mem.temp_size_in_bytes / envs
-    return out
-
-
-def measure_physics(car: str, envs: int, steps: int, repeats: int) -> dict:
-    """Physics steps/s of ``dynamics.step`` over a batch of cars (random controls)."""
-    import jax
-    import jax.numpy as jnp
-
-    from a4wd_jax import cars, dynamics
-
-    params = cars.make(car)
-    n_act = dynamics.action_size(params)
-    step = jax.vmap(dynamics.step, in_axes=(None, 0, 0))
-
-    @jax.jit
-    def run(state, key):
-        u = jax.random.uniform(key, (envs, n_act), minval=-1.0, maxval=1.0)
-
-        def body(s, _):
-            return step(params, s, u)[0], None
-
-        return jax.lax.scan(body, state, None, length=steps * SUBSTEPS)[0]
-
-    state = jax.vmap(lambda v: dynamics.init_state(params, speed=v))(
-        jnp.linspace(0.0, 60.0, envs)
-    )
-    dt = _best_of(run, state, jax.random.PRNGKey(0), repeats=repeats)
-    return {"physics_steps_per_s": envs * steps * SUBSTEPS / dt}
-
-
-def _random_starts(envs: int):
-    import jax
-
-    from a4wd_jax import make_env
-
-    env = make_env("active", start="random")
-    keys = jax.random.split(jax.random.PRNGKey(0), envs)
-    reset = jax.jit(jax.vmap(env.reset))
-    return env, reset, keys
-
-
-def measure_lidar(envs: int, repeats: int) -> dict:
-    """Scans/s of the 17-ray lidar at random start poses."""
-    import jax
-
-    from a4wd_jax import lidar
-
-    env, reset, keys = _random_starts(envs)
-    ps = reset(keys).pipeline_state
-    car = ps.car
-    scan = jax.jit(jax.vmap(lidar.scan, in_axes=(None, 0, 0, 0, 0)))
-    args = (env.track, car.x, car.y, car.yaw, ps.s)
-    dt = _best_of(scan, *args, repeats=repeats, calls=SHORT_CALLS)
-    return {"scans_per_s": envs / dt}
-
-
-def measure_reset(envs: int, repeats: int) -> dict:
-    """Random-start resets/s of a whole batch (observation and lidar scan included)."""
-    env, reset, keys = _random_starts(envs)
-    dt = _best_of(reset, keys, repeats=repeats, calls=SHORT_CALLS)
-    return {"resets_per_s": envs / dt}
-
-
-def measure_train_loop(preset: str, envs: int, iterations: int) -> dict:
-    """Env steps/s of the compiled training iteration (rollout, GAE, every epoch):
-    the mean over consecutive iterations of staggered envs (bench/train.py)."""
-    from train import loop_rate  # experiments/bench/train.py
-
-    rate, config = loop_rate(preset, envs, iterations)
-    return {"env_steps_per_s": rate, "batch_size": config.batch_size}
-
-
-def measure_brax(envs: int, iterations: int) -> dict:
-    """brax's ``ppo.train`` on our env doing the ``paper`` preset's work per iteration.
-
-    The paper preset at ``envs`` envs collects 49,152 samples per iteration (24 steps
-    of every env at 2048 envs) and makes 10 epochs of 96 minibatches of 512 samples.
-    brax does the same with ``unroll_length`` 8, ``batch_size`` 64 sequences and
-    ``num_minibatches`` 96 (3 unrolls of 8 steps per env) and
-    ``num_updates_per_batch`` 10. brax's networks are separate policy and value MLPs
-    (ours share the trunk): policy (300, 600, 600), value (300, 600, 600, 600).
-    Its ``training/sps`` of the last evaluation interval (compiled) is reported.
-    """
-    import functools
-
-    import jax
-    import jax.numpy as jnp
-
-    from a4wd_jax import make_env
-
-    if not hasattr(jax, "device_put_replicated"):  # brax 0.14.2 still calls it
-        jax.device_put_replicated = lambda x, devices: jax.tree_util.tree_map(
-            lambda a: jnp.stack([a] * len(devices)), x
-        )
-    from brax.training.agents.ppo import networks as ppo_networks
-    from brax.training.agents.ppo import train as ppo
-
-    samples = 49_152
-    unroll, minibatches = 8, 96
-    batch = samples // (unroll * minibatches)
-    if (batch * minibatches) % envs:
-        raise ValueError(f"{envs} envs do not divide {batch * minibatches} sequences")
-    sps: list[float] = []
-    ppo.train(
-        environment=make_env("active", start="random"),
-        num_timesteps=samples * iterations,
-        episode_length=2000,
-        num_envs=envs,
-        batch_size=batch,
-        num_minibatches=minibatches,
-        unroll_length=unroll,
-        num_updates_per_batch=10,
-        discounting=0.995,
-        learning_rate=2.5e-4,
-        entropy_cost=0.01,
-        normalize_observations=False,
-        network_factory=functools.partial(
-            ppo_networks.make_ppo_networks,
-            policy_hidden_layer_sizes=(300, 600, 600),
-            value_hidden_layer_sizes=(300, 600, 600, 600),
-        ),
-        num_evals=3,
-        num_eval_envs=1,
-        seed=0,
-        progress_fn=lambda step, m: sps.append(float(m.get("training/sps", 0.0))),
-    )
-    done = [x for x in sps if x > 0]
-    if not done:
-        raise RuntimeError("brax reported no training/sps")
-    return {"env_steps_per_s": done[-1], "all_sps": done}
-
-
-def measure_sb3(envs: int, iterations: int) -> dict:
-    """Stable-Baselines3's PPO training our env with the ``paper`` preset's settings.
-
-    ``a4wd_jax.sb3.make_ppo``: the paper's hyperparameters, the same shared-trunk
-    300-600-600 (+600 value) network (a features extractor), our env through the SB3
-    ``VecEnv`` adapter, PyTorch on the CPU with as many threads as cores. One
-    iteration (``envs`` x 49,152 / ``envs`` steps, then 10 epochs) warms up, the next
-    ``iterations`` are timed; the time in ``PPO.train`` (the update) is reported
-    apart from the rollout's.
-    """
-    import torch
-
-    from a4wd_jax import config as cfg
-    from a4wd_jax import sb3
-
-    torch.set_num_threads(len(os.sched_getaffinity(0)))
-    config = cfg.preset("paper", num_envs=envs)
-    batch = config.batch_size
-    model = sb3.make_ppo(config, device="cpu")
-    update_s = [0.0]
-    train = model.train
-
-    def timed_train():
-        t = time.perf_counter()
-        train()
-        update_s[0] += time.perf_counter() - t
-
-    model.train = timed_train
-    model.learn(batch)  # warm-up: the env's compilation, torch's first calls
-    update_s[0] = 0.0
-    t0 = time.perf_counter()
-    model.learn(batch * iterations, reset_num_timesteps=False)
-    dt = time.perf_counter() - t0
-    return {
-        "env_steps_per_s": batch * iterations / dt,
-        "update_s_per_iteration": update_s[0] / iterations,
-        "rollout_s_per_iteration": (dt - update_s[0]) / iterations,
-        "batch_size": batch,
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-    }
-
-
-def measure_matmul(sizes: list, repeats: int) -> dict:
-    """Float32 matmul GFLOP/s (2 n^3 per product) of square n x n products: the
-    machine's reference for how fast dense layers can run here."""
-    import jax
-    import jax.numpy as jnp
-
-    rates = {}
-    for n in sizes:
-        a = jax.random.normal(jax.random.PRNGKey(n), (n, n), jnp.float32)
-        b = jax.random.normal(jax.random.PRNGKey(n + 1), (n, n), jnp.float32)
-        mm = jax.jit(jnp.matmul)
-        calls = max(1, int(2e9 // (2 * n**3)))  # about 2 GFLOP per timing
-        rates[str(n)] = (
-            2 * n**3 / _best_of(mm, a, b, repeats=repeats, calls=calls) / 1e9
-        )
-    best = max(rates, key=rates.get)
-    return {"gflops": rates[best], "best_size": int(best), "gflops_by_size": rates}
-
-
-def network_flops(preset: str, car: str = "active") -> dict:
-    """Model FLOPs of the actor-critic per env step of training (analytic).
-
-    Dense layers only (2 per multiply-add, biases and activations left out): the
-    rollout runs one forward pass per env step, every epoch one forward and one
-    backward pass (counted as 2 forward passes) per sample.
-    """
-    from a4wd_jax import config as cfg
-    from a4wd_jax import make_env
-
-    c = cfg.preset(preset)
-    env = make_env(car)
-    obs, act = env.observation_size, env.action_size
-    head = 2 * act if c.policy_dist == "beta" else act
-    widths = [obs, *c.trunk]
-    macs = sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
-    macs += widths[-1] * head
-    value = [widths[-1], *c.value_layers, 1]
-    macs += sum(a * b for a, b in zip(value[:-1], value[1:], strict=True))
-    forward = 2 * macs
-    return {
-        "forward_flops_per_sample": forward,
-        "flops_per_env_step": forward * (1 + 3 * c.num_epochs),
-    }
-
-
-MEASURES = {
-    "brax_ppo": measure_brax,
-    "env": measure_env,
-    "physics": measure_physics,
-    "lidar": measure_lidar,
-    "matmul": measure_matmul,
-    "reset": measure_reset,
-    "sb3_ppo": measure_sb3,
-    "train_loop": measure_train_loop,
+# The targets: (name, what is divided by what, the bound on the median ratio).
+TARGETS = {
+    "env_vs_torcs": (
+        "env (standing starts, steady state, one process, 2048 envs) / TORCS per "
+        "machine (start-up removed)",
+        4.0,
+    ),
+    "compile": ("compile time of the cpu preset's programs: reference / this", 2.0),
+    "end_to_end": ("a 1 M-step cpu run end to end: this / reference", 1.5),
+    "lidar": ("lidar scans/s at 2048 cars: this / baseline", 5.0),
 }
 
 
-def worker(spec: str) -> None:
-    """Run one measurement (a JSON {"kind": ..., **kwargs}) and print its JSON."""
-    import jax
-
-    import a4wd_jax
-
-    kw = json.loads(spec)
-    out = MEASURES[kw.pop("kind")](**kw)
-    out["package"] = str(Path(a4wd_jax.__file__).resolve().parent)
-    out["devices"] = [str(d) for d in jax.devices()]
-    print("RESULT " + json.dumps(out))
+# -- statistics (pure; tests/test_bench.py) --------------------------------------------
 
 
-# -- orchestration -------------------------------------------------------------------
+def spread(values) -> dict:
+    """min / median / max of a list of numbers (with the values and their count)."""
+    v = [float(x) for x in values]
+    if not v:
+        raise ValueError("no values")
+    return {
+        "min": min(v),
+        "median": statistics.median(v),
+        "max": max(v),
+        "n": len(v),
+        "values": v,
+    }
+
+
+def paired_ratios(numerators, denominators) -> dict:
+    """`spread` of the ratios of values measured side by side in one repeat each."""
+    if len(numerators) != len(denominators):
+        raise ValueError(
+            f"{len(numerators)} numerators, {len(denominators)} denominators"
+        )
+    return spread(a / b for a, b in zip(numerators, denominators, strict=True))
+
+
+def verdict(ratio: dict, bound: float) -> str:
+    """'met' when the median ratio reaches the bound, else 'missed'; a target needs
+    at least 3 repeats."""
+    if ratio["n"] < 3:
+        return "too few repeats"
+    return "met" if ratio["median"] >= bound else "missed"
+
+
+def shared_clock_rate(results: list[dict], envs: int, steps: int) -> float:
+    """Agent steps/s of processes that ran at once: their summed steps over one wall
+    clock, from the first one's start to the last one's end."""
+    start = min(r["wall_start"] for r in results)
+    end = max(r["wall_end"] for r in results)
+    return len(results) * envs * steps / (end - start)
+
+
+# -- processes -------------------------------------------------------------------------
 
 
 def load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo, or what platform knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine() -> dict:
+    return {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
 
 
 def versions() -> dict:
@@ -379,8 +136,9 @@ def git(*args: str, cwd: Path = ROOT) -> str:
     ).stdout.strip()
 
 
-def baseline_tree(commit: str, folder: Path) -> Path:
-    """A detached worktree of ``commit`` (made once, reused while it matches)."""
+def worktree(commit: str) -> Path:
+    """A detached worktree of ``commit`` in the temp folder (made once, reused)."""
+    folder = Path(tempfile.gettempdir()) / f"a4wd_bench_{commit}"
     if (folder / ".git").exists():
         if git("rev-parse", "HEAD", cwd=folder) == git("rev-parse", commit):
             return folder
@@ -389,29 +147,38 @@ def baseline_tree(commit: str, folder: Path) -> Path:
     return folder
 
 
-def spawn(root: Path, spec: dict, *, pin: int | None = None, timeout: float = 1800):
-    """Start one measurement of the package in ``root`` in a fresh process."""
+def _cold_env(root: Path, pin: int | None = None) -> dict:
+    """A fresh process's environment: ``root``'s package, no compilation cache (a
+    cold start, as on a fresh machine: neither JAX's variable nor the CLI's own
+    cache, ``a4wd_jax.xla_cache``), one XLA thread when pinned to a core."""
     env = dict(os.environ, PYTHONPATH=str(root), A4WD_JAX_CACHE="off")
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # compile times are not measured
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     if pin is not None:
-        cmd = ["taskset", "-c", str(pin), *cmd]
         env["XLA_FLAGS"] = (
             env.get("XLA_FLAGS", "")
             + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
         ).strip()
+    return env
+
+
+def spawn(root: Path, spec: dict, pin: int | None = None) -> subprocess.Popen:
+    """Start one measurement (``bench_measures.MEASURES[spec["kind"]]``) of the
+    package in ``root`` in a fresh process."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
+    if pin is not None:
+        cmd = ["taskset", "-c", str(pin), *cmd]
     return subprocess.Popen(
         cmd,
         cwd=root,
-        env=env,
+        env=_cold_env(root, pin),
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-    ), timeout
+    )
 
 
-def collect(proc_timeout) -> dict:
-    proc, timeout = proc_timeout
+def collect(proc: subprocess.Popen, timeout: float = 1800) -> dict:
     out, err = proc.communicate(timeout=timeout)
     for line in out.splitlines():
         if line.startswith("RESULT "):
@@ -419,66 +186,71 @@ def collect(proc_timeout) -> dict:
     raise RuntimeError(f"measurement failed (exit {proc.returncode}):\n{err[-2000:]}")
 
 
-def measure(root: Path, spec: dict, log: list) -> dict:
-    before = load()
-    t0 = time.perf_counter()
-    result = collect(spawn(root, spec))
-    result.update(spec=spec, load_before=before, load_after=load())
-    result["wall_s"] = round(time.perf_counter() - t0, 1)
-    log.append(result)
-    print(f"  {json.dumps(spec)}: {_brief(result)}", flush=True)
-    return result
+class Log:
+    """Every measurement of one run, each with its spec, load averages and wall time."""
+
+    def __init__(self):
+        self.entries: list[dict] = []
+
+    def add(self, label: str, spec: dict, before: list, t0: float, result: dict):
+        result.update(label=label, spec=spec, load_before=before, load_after=load())
+        result["wall_s"] = round(time.perf_counter() - t0, 1)
+        self.entries.append(result)
+        print(f"  {label} {json.dumps(spec)}: {_brief(result)}", flush=True)
+        return result
+
+    def measure(self, label: str, root: Path, spec: dict) -> dict:
+        before, t0 = load(), time.perf_counter()
+        return self.add(label, spec, before, t0, collect(spawn(root, spec)))
 
 
 def _brief(result: dict) -> str:
-    for key in ("agent_steps_per_s", "physics_steps_per_s", "scans_per_s"):
+    keys = ("agent_steps_per_s", "physics_steps_per_s", "scans_per_s", "resets_per_s")
+    for key in (*keys, "env_steps_per_s", "total_s", "gflops"):
         if key in result:
-            return f"{result[key]:,.0f} {key}"
-    for key in ("resets_per_s", "env_steps_per_s"):
-        if key in result:
-            return f"{result[key]:,.0f} {key}"
-    return str(result)
+            return f"{result[key]:,.1f} {key}"
+    return ", ".join(f"{k} {v:,.0f}" for k, v in result.items() if "per_s" in k)
 
 
-def train_end_to_end(root: Path, preset: str, envs: int, steps: int) -> dict:
-    """Wall time of ``python -m a4wd_jax.train`` for ``steps`` env steps."""
+def per_core(log: Log, root: Path, spec: dict, cores: int) -> dict:
+    """``env_per_core`` in one process per core, started on one shared clock: every
+    process compiles and warms up, then all are told GO at once."""
+    before, t0 = load(), time.perf_counter()
+    procs = [spawn(root, spec, pin=i) for i in range(cores)]
+    for p in procs:  # wait for every warm-up
+        for line in p.stdout:
+            if line.strip() == "READY":
+                break
+        else:
+            raise RuntimeError(f"a per-core process ended early:\n{p.stderr.read()}")
+    for p in procs:
+        p.stdin.write("GO\n")
+        p.stdin.flush()
+    each = [collect(p) for p in procs]
+    rate = shared_clock_rate(each, spec["envs"], spec["steps"])
+    result = {"agent_steps_per_s": rate, "processes": cores, "each": each}
+    return log.add("per_core", spec, before, t0, result)
+
+
+def train_end_to_end(log: Log, label: str, root: Path, preset: str, envs: int) -> dict:
+    """Wall time of ``python -m a4wd_jax.train`` for `E2E_STEPS` env steps, cold."""
+    spec = {"kind": "train_end_to_end", "preset": preset, "envs": envs}
+    before, t0 = load(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
-        cmd = [
-            sys.executable,
-            "-m",
-            "a4wd_jax.train",
-            "--preset",
-            preset,
-            "--envs",
-            str(envs),
-            "--total-steps",
-            str(steps),
-            "--out",
-            str(out),
-            "--eval-every",
-            str(max(1, steps // 2)),
-            "--no-progress",
-        ]
-        # A cold start, as on a fresh machine and as the baseline (which has no
-        # cache): neither JAX's variable nor the CLI's own cache (a4wd_jax.xla_cache).
-        env = dict(os.environ, PYTHONPATH=str(root), A4WD_JAX_CACHE="off")
-        env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        before = load()
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
+        cmd = [sys.executable, "-m", "a4wd_jax.train", "--preset", preset]
+        cmd += ["--envs", str(envs), "--total-steps", str(E2E_STEPS), "--out", str(out)]
+        cmd += ["--eval-every", str(E2E_STEPS // 2), "--no-progress"]
+        t1 = time.perf_counter()
+        proc = subprocess.run(
+            cmd, cwd=root, env=_cold_env(root), capture_output=True, text=True
+        )
+        wall = time.perf_counter() - t1
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
-        done = _env_steps_done(out) or steps
-    return {
-        "env_steps": done,
-        "wall_s": round(wall, 1),
-        "env_steps_per_s": done / wall,
-        "load_before": before,
-        "load_after": load(),
-        "spec": {"kind": "train_end_to_end", "preset": preset, "envs": envs},
-    }
+        done = _env_steps_done(out) or E2E_STEPS
+    result = {"env_steps": done, "run_s": wall, "env_steps_per_s": done / wall}
+    return log.add(label, spec, before, t0, result)
 
 
 def _env_steps_done(run: Path) -> int | None:
@@ -493,298 +265,385 @@ def _env_steps_done(run: Path) -> int | None:
     return int(float(lines[-1].split(",")[head.index("env_steps")]))
 
 
-def torcs(laps: int) -> dict | None:
-    sys.path.insert(0, str(BENCH))
-    import env as bench_env  # experiments/bench/env.py: the TORCS race file and timer
-
-    if bench_env._torcs_binary() is None:
+def torcs_repeat(log: Log, args) -> dict | None:
+    if bench_torcs.binary() is None:
         return None
-    before = load()
-    one, two = bench_env.torcs_rates(laps)
+    before, t0 = load(), time.perf_counter()
+    result = bench_torcs.rates(1, args.torcs_laps, args.cores)
+    for key in ("one_process", "per_machine"):
+        result[f"agent_steps_per_s_{key}"] = (
+            result[f"physics_steps_per_s_{key}"] / bm.SUBSTEPS
+        )
+    return log.add(
+        "torcs", {"kind": "torcs", "laps": args.torcs_laps}, before, t0, result
+    )
+
+
+# -- the protocol ----------------------------------------------------------------------
+
+
+def env_spec(args, car="active", envs=None, start="standing") -> dict:
     return {
-        "physics_steps_per_s_one_process": one,
-        "physics_steps_per_s_two_processes": two,
-        "agent_steps_per_s_one_process": one / SUBSTEPS,
-        "agent_steps_per_s_two_processes": two / SUBSTEPS,
-        "laps": laps,
-        "load_before": before,
-        "load_after": load(),
+        "kind": "env_steady",
+        "car": car,
+        "envs": envs or args.at,
+        "start": start,
+        "warmup": args.warmup,
+        "steps": args.steps,
     }
 
 
-def ours_per_core(root: Path, envs: int, steps: int, repeats: int) -> dict:
-    """Our env as one process per core, each pinned to its core with one XLA thread."""
-    cores = min(os.cpu_count() or 1, 2)
-    spec = {
-        "kind": "env",
-        "car": "active",
-        "envs": envs,
-        "steps": steps,
-        "repeats": repeats,
-    }
-    before = load()
-    procs = [spawn(root, spec, pin=i) for i in range(cores)]
-    rates = [collect(p)["agent_steps_per_s"] for p in procs]
-    return {
-        "processes": cores,
-        "agent_steps_per_s": sum(rates),
-        "each": rates,
-        "load_before": before,
-        "load_after": load(),
-    }
+def repeat(log: Log, args, roots: dict, r: int) -> dict:
+    """One repeat of everything a target rests on, the contenders alternating (their
+    order reversed on odd repeats, so that neither always runs first)."""
 
+    def pair(label, spec, a="today", b="reference"):
+        order = (a, b) if r % 2 == 0 else (b, a)
+        got = {
+            k: log.measure(f"{label} {k}", roots[k], spec) for k in order if k in roots
+        }
+        return got.get(a), got.get(b)
 
-def run_all(args) -> dict:
-    results: dict = {
-        "machine": {
-            "cpu": cpu_name(),
-            "cores": os.cpu_count(),
-            "platform": platform.platform(),
-            "load_at_start": load(),
-        },
-        "versions": versions(),
-        "commit": git("rev-parse", "--short", "HEAD"),
-        "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-        "baseline": None,
-        "protocol": "random starts, uniform random actions in [-1, 1], auto-reset",
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "log": [],
-    }
-    log = results["log"]
-    today: dict = {"env": {}, "physics": {}}
-    roots = {"today": ROOT}
-    if not args.no_baseline:
-        folder = Path(tempfile.gettempdir()) / f"a4wd_bench_{args.baseline}"
-        roots["baseline"] = baseline_tree(args.baseline, folder)
-        results["baseline"] = git("rev-parse", "--short", args.baseline)
-    n = args.at
-    s, r = args.steps, args.repeats
-    print("env agent steps/s (this checkout)")
-    for car in args.cars:
-        for envs in args.envs if car == args.cars[0] else [n]:
-            spec = {"kind": "env", "car": car, "envs": envs, "steps": s, "repeats": r}
-            today["env"][(car, envs)] = measure(ROOT, spec, log)
-    print(f"parts at {n} envs")
-    side: dict = {}
-    for name, root in roots.items():
-        part = side[name] = {}
-        for car in args.cars:
-            if name == "today":
-                part[("env", car)] = today["env"].get((car, n))
-            if part.get(("env", car)) is None:
-                spec = {"kind": "env", "car": car, "envs": n, "steps": s, "repeats": r}
-                part[("env", car)] = measure(root, spec, log)
-            spec = {
-                "kind": "physics",
-                "car": car,
-                "envs": n,
-                "steps": max(2, s // 5),
-                "repeats": r,
-            }
-            part[("physics", car)] = measure(root, spec, log)
-        part["lidar"] = measure(root, {"kind": "lidar", "envs": n, "repeats": r}, log)
-        part["reset"] = measure(root, {"kind": "reset", "envs": n, "repeats": r}, log)
-    results["torcs"] = None if args.no_torcs else torcs(args.torcs_laps)
-    if results["torcs"] is not None:
-        print("  TORCS:", json.dumps(results["torcs"]))
-    results["ours_per_core"] = ours_per_core(ROOT, n, s, r)
-    print("  ours, one process per core:", json.dumps(results["ours_per_core"]))
-    train: dict = {}
+    out: dict = {}
+    out["env_standing"] = log.measure("env standing", ROOT, env_spec(args))
+    out["torcs"] = None if args.no_torcs else torcs_repeat(log, args)
+    out["env_random"] = log.measure("env random", ROOT, env_spec(args, start="random"))
+    spec = dict(env_spec(args), kind="env_per_core")
+    out["per_core"] = per_core(log, ROOT, spec, args.cores)
+    lid = {"kind": "lidar", "envs": args.at, "repeats": 5}
+    out["lidar"], out["lidar_baseline"] = pair("lidar", lid, b="baseline")
     if not args.no_train:
-        print("training")
-        for name, root in roots.items():
-            for preset in args.presets:
-                spec = {
-                    "kind": "train_loop",
-                    "preset": preset,
-                    "envs": n,
-                    "iterations": LOOP_ITERATIONS.get(preset, 3),
-                }
-                train[(name, preset, "loop")] = measure(root, spec, log)
-                steps = args.train_steps.get(preset, TRAIN_STEPS.get(preset, 1_000_000))
-                e2e = train_end_to_end(root, preset, n, steps)
-                log.append(e2e)
-                print(f"  {name} {preset} end to end: {_brief(e2e)}", flush=True)
-                train[(name, preset, "end_to_end")] = e2e
-        if "paper" in args.presets and not args.no_brax:
-            spec = {"kind": "brax_ppo", "envs": n, "iterations": args.brax_iterations}
-            train[("today", "paper", "brax")] = measure(ROOT, spec, log)
-        if "paper" in args.presets and not args.no_sb3:
-            sb3_vs_ours(args, train, log)
-    if not args.no_matmul:
-        print("float32 matmul reference")
-        spec = {"kind": "matmul", "sizes": [512, 1024, 2048, 4096], "repeats": 3}
-        results["matmul"] = measure(ROOT, spec, log)
-        results["network_flops"] = {p: network_flops(p) for p in args.presets}
-    results["machine"]["load_at_end"] = load()
-    results["table"] = table(args, today, side, results, train)
-    return results
+        spec = {"kind": "compile_times", "preset": "cpu", "envs": args.at}
+        out["compile"], out["compile_reference"] = pair("compile", spec)
+        order = ("today", "reference") if r % 2 == 0 else ("reference", "today")
+        for k in order:
+            if k in roots:
+                name = "e2e" if k == "today" else "e2e_reference"
+                out[name] = train_end_to_end(log, f"e2e {k}", roots[k], "cpu", args.at)
+    return out
 
 
-def sb3_vs_ours(args, train: dict, log: list) -> None:
-    """SB3's PPO and our ``paper`` preset, both at SB3's layout (``--sb3-envs`` envs x
-    49,152 / envs steps per rollout); skipped with one line where SB3 is missing."""
+def once(log: Log, args, roots: dict) -> dict:
+    """What no target rests on: one measurement each."""
+    out: dict = {"env_envs": {}}
+    for envs in args.envs:
+        out["env_envs"][envs] = log.measure("env", ROOT, env_spec(args, envs=envs))
+    out["env_passive"] = log.measure("env passive", ROOT, env_spec(args, car="passive"))
+    for k in ("today", "baseline"):
+        if k not in roots:
+            continue
+        spec = env_spec(args, start="random")
+        out[f"env_random_{k}"] = log.measure(f"env random {k}", roots[k], spec)
+        for car in ("active", "passive"):
+            spec = {"kind": "physics", "car": car, "envs": args.at, "steps": 4}
+            out[f"physics_{car}_{k}"] = log.measure(
+                "physics", roots[k], spec | {"repeats": 3}
+            )
+        spec = {"kind": "reset", "envs": args.at, "repeats": 3}
+        out[f"reset_{k}"] = log.measure("reset", roots[k], spec)
+    if not args.no_train:
+        for preset in ("cpu", "paper"):
+            spec = {"kind": "train_loop", "preset": preset, "envs": args.at}
+            spec["iterations"] = LOOP_ITERATIONS[preset]
+            out[f"loop_{preset}"] = log.measure("loop", ROOT, spec)
+        if not args.no_brax:
+            spec = {
+                "kind": "brax_ppo",
+                "envs": args.at,
+                "iterations": args.brax_iterations,
+            }
+            out["brax"] = log.measure("brax", ROOT, spec)
+        if not args.no_sb3 and _has_sb3():
+            spec = {"kind": "sb3_ppo", "envs": args.sb3_envs, "iterations": 2}
+            out["sb3"] = log.measure("sb3", ROOT, spec)
+            spec = {"kind": "train_loop", "preset": "paper", "envs": args.sb3_envs}
+            out["loop_paper_sb3_layout"] = log.measure(
+                "loop", ROOT, spec | {"iterations": 2}
+            )
+    spec = {"kind": "matmul", "sizes": [512, 1024, 2048, 4096], "repeats": 3}
+    out["matmul"] = log.measure("matmul", ROOT, spec)
+    return out
+
+
+def _has_sb3() -> bool:
     import importlib.util
 
-    missing = [
-        m for m in ("torch", "stable_baselines3") if not importlib.util.find_spec(m)
-    ]
-    if missing:
-        print(
-            f"  SB3: skipped ({', '.join(missing)} not installed; "
-            "pip install -e '.[bench]', see docs/benchmarks.md)"
-        )
-        return
-    n = args.sb3_envs
-    spec = {"kind": "sb3_ppo", "envs": n, "iterations": args.sb3_iterations}
-    train[("today", "paper", "sb3")] = measure(ROOT, spec, log)
-    spec = {
-        "kind": "train_loop",
-        "preset": "paper",
-        "envs": n,
-        "iterations": args.sb3_iterations,
-    }
-    train[("today", "paper", "loop_sb3_layout")] = measure(ROOT, spec, log)
+    return all(importlib.util.find_spec(m) for m in ("torch", "stable_baselines3"))
 
 
-def _rate(result: dict | None, key: str) -> float | None:
-    return None if result is None else result.get(key)
+def targets(reps: list[dict]) -> dict:
+    """Each target's paired ratios over the repeats, and whether it is met."""
+
+    def series(name, key):
+        return [rep[name][key] for rep in reps if rep.get(name)]
+
+    out = {}
+
+    def add(name, num, den):
+        if num and den and len(num) == len(den):
+            ratio = paired_ratios(num, den)
+            what, bound = TARGETS[name]
+            out[name] = {"what": what, "bound": bound, **ratio}
+            out[name]["verdict"] = verdict(ratio, bound)
+
+    torcs = series("torcs", "agent_steps_per_s_per_machine")
+    add("env_vs_torcs", series("env_standing", "agent_steps_per_s"), torcs)
+    add("compile", series("compile_reference", "total_s"), series("compile", "total_s"))
+    add(
+        "end_to_end",
+        series("e2e", "env_steps_per_s"),
+        series("e2e_reference", "env_steps_per_s"),
+    )
+    add(
+        "lidar", series("lidar", "scans_per_s"), series("lidar_baseline", "scans_per_s")
+    )
+    return out
 
 
-def table(args, today, side, results, train) -> list[list[str]]:
-    """Rows of the results table: what, this checkout, baseline, ratio."""
-    rows = [["what", "this checkout", f"baseline {results['baseline'] or '-'}", "x"]]
+def repeated_rows(reps: list[dict]) -> list[list[str]]:
+    """Rows of the repeated measurements: what, min, median, max (n repeats)."""
 
-    def row(what, now, then, unit=""):
-        ratio = f"{now / then:.2f}" if now and then else "-"
-        fmt = lambda v: "-" if v is None else f"{v:,.0f}{unit}"  # noqa: E731
-        rows.append([what, fmt(now), fmt(then), ratio])
+    def series(name, key):
+        return [rep[name][key] for rep in reps if rep.get(name)]
 
-    base = side.get("baseline", {})
-    for car in args.cars:
-        for envs in args.envs if car == args.cars[0] else [args.at]:
-            now = _rate(today["env"][(car, envs)], "agent_steps_per_s")
-            then = None
-            if envs == args.at:
-                then = _rate(base.get(("env", car)), "agent_steps_per_s")
-            row(f"env agent steps/s, {car}, {envs} envs", now, then)
-    n = args.at
-    for car in args.cars:
-        row(
-            f"physics steps/s, {car}, {n} cars",
-            _rate(side["today"][("physics", car)], "physics_steps_per_s"),
-            _rate(base.get(("physics", car)), "physics_steps_per_s"),
-        )
+    rows = []
+
+    def row(what, values, fmt="{:,.0f}"):
+        if values:
+            s = spread(values)
+            rows.append(
+                [
+                    what,
+                    *(fmt.format(s[k]) for k in ("min", "median", "max")),
+                    str(s["n"]),
+                ]
+            )
+
     row(
-        f"lidar scans/s, {n} cars",
-        _rate(side["today"]["lidar"], "scans_per_s"),
-        _rate(base.get("lidar"), "scans_per_s"),
+        "env agent steps/s, active, 2048 envs, standing starts",
+        series("env_standing", "agent_steps_per_s"),
     )
     row(
-        f"random-start resets/s, {n} envs (whole batch)",
-        _rate(side["today"]["reset"], "resets_per_s"),
-        _rate(base.get("reset"), "resets_per_s"),
+        "env agent steps/s, active, 2048 envs, random starts",
+        series("env_random", "agent_steps_per_s"),
     )
-    for car in args.cars:
-        now = side["today"][("env", car)]
-        then = base.get(("env", car))
+    row(
+        "env agent steps/s, one process per core (shared clock)",
+        series("per_core", "agent_steps_per_s"),
+    )
+    row(
+        "TORCS agent steps/s, one process",
+        series("torcs", "agent_steps_per_s_one_process"),
+    )
+    row(
+        "TORCS agent steps/s, one process per core",
+        series("torcs", "agent_steps_per_s_per_machine"),
+    )
+    if reps and reps[0].get("torcs"):
+        ours = [rep["per_core"]["agent_steps_per_s"] for rep in reps]
         row(
-            f"env state bytes per env, {car}",
-            _rate(now, "state_bytes_per_env"),
-            _rate(then, "state_bytes_per_env"),
-            " B",
+            "ours per core / TORCS per machine",
+            [
+                a / rep["torcs"]["agent_steps_per_s_per_machine"]
+                for a, rep in zip(ours, reps, strict=True)
+            ],
+            "{:.2f}",
         )
+        ours = [rep["env_random"]["agent_steps_per_s"] for rep in reps]
         row(
-            f"compiled step temporaries per env, {car}",
-            _rate(now, "step_temp_bytes_per_env"),
-            _rate(then, "step_temp_bytes_per_env"),
-            " B",
+            "ours random starts (one process) / TORCS per machine",
+            [
+                a / rep["torcs"]["agent_steps_per_s_per_machine"]
+                for a, rep in zip(ours, reps, strict=True)
+            ],
+            "{:.2f}",
         )
-    for preset in args.presets:
-        for part in ("loop", "end_to_end"):
-            label = "compiled iteration" if part == "loop" else "end to end"
-            row(
-                f"training env steps/s, {preset} preset, {label}",
-                _rate(train.get(("today", preset, part)), "env_steps_per_s"),
-                _rate(train.get(("baseline", preset, part)), "env_steps_per_s"),
-            )
-
-    def note(what, value, ratio=""):
-        rows.append([what, value, "", ratio])
-
-    brax = _rate(train.get(("today", "paper", "brax")), "env_steps_per_s")
-    if brax:
-        ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
-        ratio = f"{ours / brax:.2f}" if ours else "-"
-        note("brax ppo.train, the paper preset's work, compiled", f"{brax:,.0f}", ratio)
-    sb3 = train.get(("today", "paper", "sb3"))
-    if sb3:
-        sb3_envs = sb3["spec"]["envs"]
-        ours = _rate(train.get(("today", "paper", "loop")), "env_steps_per_s")
-        same = _rate(
-            train.get(("today", "paper", "loop_sb3_layout")), "env_steps_per_s"
-        )
-        sps = sb3["env_steps_per_s"]
-        note(
-            f"SB3 PPO (torch {sb3['torch']}, {sb3['torch_threads']} threads), "
-            f"the paper preset's work, {sb3_envs} envs (x: ours at {n} envs / SB3)",
-            f"{sps:,.0f}",
-            f"{ours / sps:.2f}" if ours else "-",
-        )
-        r, u = sb3["rollout_s_per_iteration"], sb3["update_s_per_iteration"]
-        note(f"SB3 PPO seconds per iteration: rollout {r:.1f}, update {u:.1f}", "")
-        if same:
-            note(
-                f"ours, paper preset, {sb3_envs} envs (SB3's layout), compiled "
-                "iteration (x: / SB3)",
-                f"{same:,.0f}",
-                f"{same / sps:.2f}",
-            )
-    mm = results.get("matmul")
-    if mm:
-        note(
-            f"float32 matmul GFLOP/s, best of n = 512-4096 (n = {mm['best_size']})",
-            f"{mm['gflops']:,.1f}",
-        )
-        for preset in args.presets:
-            rate = _rate(train.get(("today", preset, "loop")), "env_steps_per_s")
-            flops = results["network_flops"][preset]["flops_per_env_step"]
-            if rate:
-                gf = rate * flops / 1e9
-                note(
-                    f"{preset} preset's compiled iteration, network GFLOP/s "
-                    "(x: of the matmul reference)",
-                    f"{gf:,.1f}",
-                    f"{gf / mm['gflops']:.2f}",
-                )
-        if sb3:
-            gf = (
-                sb3["env_steps_per_s"]
-                * results["network_flops"]["paper"]["flops_per_env_step"]
-                / 1e9
-            )
-            note(
-                "SB3 PPO, network GFLOP/s (x: of the matmul reference)",
-                f"{gf:,.1f}",
-                f"{gf / mm['gflops']:.2f}",
-            )
-    t = results["torcs"]
-    per_core = results["ours_per_core"]["agent_steps_per_s"]
-    note(f"ours, one process per core, {n} envs each", f"{per_core:,.0f}")
-    if t is not None:
-        two = t["agent_steps_per_s_two_processes"]
-        note(
-            "TORCS agent steps/s, one process",
-            f"{t['agent_steps_per_s_one_process']:,.0f}",
-        )
-        note("TORCS agent steps/s, one process per core", f"{two:,.0f}")
-        ours = _rate(today["env"].get(("active", n)), "agent_steps_per_s")
-        if ours:
-            note(
-                f"ours ({n} envs, one process) / TORCS per machine", f"{ours / two:.2f}"
-            )
-        note("ours (one process per core) / TORCS per machine", f"{per_core / two:.2f}")
+    row("lidar scans/s, 2048 cars", series("lidar", "scans_per_s"))
+    row(
+        f"lidar scans/s, 2048 cars, baseline {BASELINE}",
+        series("lidar_baseline", "scans_per_s"),
+    )
+    row("compile s, cpu preset, all programs", series("compile", "total_s"), "{:.1f}")
+    row(
+        f"compile s, cpu preset, reference {REFERENCE}",
+        series("compile_reference", "total_s"),
+        "{:.1f}",
+    )
+    for part in ("init", "iteration", "eval"):
+        vals = [
+            rep["compile"][part]["trace_lower_s"] + rep["compile"][part]["compile_s"]
+            for rep in reps
+            if rep.get("compile")
+        ]
+        row(f"compile s, cpu preset, {part} program", vals, "{:.1f}")
+        vals = [
+            rep["compile_reference"][part]["trace_lower_s"]
+            + rep["compile_reference"][part]["compile_s"]
+            for rep in reps
+            if rep.get("compile_reference")
+        ]
+        row(f"compile s, cpu preset, {part} program, reference", vals, "{:.1f}")
+    row("1 M-step cpu run end to end, env steps/s", series("e2e", "env_steps_per_s"))
+    row(
+        f"1 M-step cpu run end to end, env steps/s, reference {REFERENCE}",
+        series("e2e_reference", "env_steps_per_s"),
+    )
     return rows
+
+
+def once_rows(one: dict, at: int) -> list[list[str]]:
+    """Rows of the single measurements: what, this checkout, baseline, x (no target
+    rests on them: one sample each)."""
+    rows = []
+
+    def row(what, now, then=None, fmt="{:,.0f}"):
+        ratio = f"{now / then:.2f}" if now and then else ""
+        cells = [fmt.format(v) if v is not None else "" for v in (now, then)]
+        rows.append([what, *cells, ratio])
+
+    def get(name, key):
+        return (one.get(name) or {}).get(key)
+
+    for envs, res in sorted(one["env_envs"].items()):
+        row(
+            f"env agent steps/s, active, {envs} envs, standing",
+            res["agent_steps_per_s"],
+        )
+    row(
+        f"env agent steps/s, passive, {at} envs, standing",
+        get("env_passive", "agent_steps_per_s"),
+    )
+    row(
+        f"env agent steps/s, active, {at} envs, random starts (x: / baseline)",
+        get("env_random_today", "agent_steps_per_s"),
+        get("env_random_baseline", "agent_steps_per_s"),
+    )
+    for car in ("active", "passive"):
+        row(
+            f"physics steps/s, {car}, {at} cars",
+            get(f"physics_{car}_today", "physics_steps_per_s"),
+            get(f"physics_{car}_baseline", "physics_steps_per_s"),
+        )
+    row(
+        f"random-start resets/s, {at} envs (whole batch)",
+        get("reset_today", "resets_per_s"),
+        get("reset_baseline", "resets_per_s"),
+    )
+    for car, name in (("active", "env_standing_once"), ("passive", "env_passive")):
+        res = one.get(name) or {}
+        row(f"env state bytes per env, {car}", res.get("state_bytes_per_env"))
+        row(
+            f"compiled step temporaries per env [B], {car}",
+            res.get("step_temp_bytes_per_env"),
+        )
+    for preset in ("cpu", "paper"):
+        row(
+            f"training env steps/s, {preset} preset, compiled iteration",
+            get(f"loop_{preset}", "env_steps_per_s"),
+        )
+    return rows
+
+
+def peer_rows(one: dict) -> list[list[str]]:
+    """brax, SB3 and the matmul reference against ours: raw rates and per FLOP."""
+    rows = []
+    ours = (one.get("loop_paper") or {}).get("env_steps_per_s")
+    ours_f = bm.network_flops("paper")["flops_per_env_step"]
+    brax = one.get("brax")
+    if brax and ours:
+        brax_f = bm.brax_flops()["flops_per_env_step"]
+        rows.append(
+            [
+                f"brax ppo.train, the paper preset's work, standing starts, policy "
+                f"{brax['policy_hidden']} + value {brax['value_hidden']}",
+                f"{brax['env_steps_per_s']:,.0f}",
+                f"ours / brax {ours / brax['env_steps_per_s']:.2f}",
+                f"per FLOP {ours * ours_f / (brax['env_steps_per_s'] * brax_f):.2f}"
+                f" (brax {brax_f / ours_f:.2f} x our FLOPs per env step)",
+            ]
+        )
+    sb3 = one.get("sb3")
+    if sb3 and ours:
+        same = (one.get("loop_paper_sb3_layout") or {}).get("env_steps_per_s")
+        sps = sb3["env_steps_per_s"]
+        rows.append(
+            [
+                f"SB3 PPO (torch {sb3['torch']}, {sb3['torch_threads']} threads), "
+                f"the paper preset's work, {sb3['spec']['envs']} envs; per iteration: "
+                f"rollout "
+                f"{sb3['rollout_s_per_iteration']:.1f} s, "
+                f"update {sb3['update_s_per_iteration']:.1f} s",
+                f"{sps:,.0f}",
+                f"ours (2048 envs) / SB3 {ours / sps:.2f}",
+                f"ours at SB3's layout / SB3 {same / sps:.2f}" if same else "",
+            ]
+        )
+    mm = one.get("matmul")
+    if mm:
+        rows.append(
+            [
+                f"float32 matmul GFLOP/s, best of n = 512-4096 (n = {mm['best_size']})",
+                f"{mm['gflops']:,.1f}",
+                "",
+                "",
+            ]
+        )
+        for preset in ("cpu", "paper"):
+            rate = (one.get(f"loop_{preset}") or {}).get("env_steps_per_s")
+            if rate:
+                gf = rate * bm.network_flops(preset)["flops_per_env_step"] / 1e9
+                rows.append(
+                    [
+                        f"{preset} preset's compiled iteration, network GFLOP/s",
+                        f"{gf:,.1f}",
+                        f"of the matmul reference {gf / mm['gflops']:.2f}",
+                        "",
+                    ]
+                )
+    return rows
+
+
+# -- results files ---------------------------------------------------------------------
+
+
+def history_entry(results: dict) -> dict:
+    """The run's line of the history: its machine, commit and headline medians."""
+    t = results["targets"]
+    return {
+        "date": results["date"],
+        "commit": results["commit"],
+        "machine": results["machine"],
+        "protocol": results["protocol_version"],
+        "medians": {k: v["median"] for k, v in t.items()},
+    }
+
+
+def history_rows(history: list[dict]) -> list[list[str]]:
+    """One row per run, with its machine; ratios are only ever within a row."""
+    rows = []
+    for h in history:
+        m = h["machine"]
+        cells = [
+            h["date"],
+            h["commit"],
+            f"{m['cpu']}, {m['cores']} cores, {m['platform']}",
+            str(h.get("protocol", "-")),
+        ]
+        med = h.get("medians", {})
+        cells += [f"{med[k]:.2f}" if k in med else "-" for k in TARGETS]
+        rows.append(cells)
+    return rows
+
+
+def same_machine(a: dict, b: dict) -> bool:
+    """Two runs may be compared only on the same CPU model, core count and platform."""
+    keys = ("cpu", "cores", "platform")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+def _table(head: list[str], rows: list[list[str]], align: str) -> list[str]:
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(align) + " |"]
+    return lines + ["| " + " | ".join(r) + " |" for r in rows]
 
 
 def markdown(results: dict) -> str:
@@ -792,78 +651,201 @@ def markdown(results: dict) -> str:
     lines = [
         "# Throughput benchmark (`python experiments/bench/run.py`)",
         "",
-        "Written by the script; do not edit by hand. "
-        f"Run of {results['date']} at commit {results['commit']}"
-        f"{' (with uncommitted changes)' if results['dirty'] else ''}; "
-        f"baseline {results['baseline']} (the commit before the throughput issue).",
+        "Written by the script; do not edit by hand. The protocol is "
+        "[README.md](README.md)'s (version "
+        f"{results['protocol_version']}). Run of {results['date']} at commit "
+        f"{results['commit']}{' (uncommitted changes)' if results['dirty'] else ''}"
+        f"; baseline {results['baseline']}, reference {results['reference']}; "
+        f"{results['repeats']} repeats.",
         "",
         f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}; load average "
         f"(1, 5, 15 min) {m['load_at_start']} at the start, {m['load_at_end']} at "
         "the end (each measurement's own is in RESULTS.json).",
         "Packages: "
-        + ", ".join(f"{k} {val or 'not installed'}" for k, val in v.items())
+        + ", ".join(f"{k} {x or 'not installed'}" for k, x in v.items())
         + ".",
-        f"Protocol: {results['protocol']}.",
+        "",
+        "## Targets (median of paired ratios, one per repeat)",
         "",
     ]
-    rows = results["table"]
-    lines.append("| " + " | ".join(rows[0]) + " |")
-    lines.append("| --- | ---: | ---: | ---: |")
-    lines += ["| " + " | ".join(r) + " |" for r in rows[1:]]
+    rows = [
+        [
+            t["what"],
+            f"{t['min']:.2f}",
+            f"{t['median']:.2f}",
+            f"{t['max']:.2f}",
+            f">= {t['bound']:g}",
+            t["verdict"],
+        ]
+        for t in results["targets"].values()
+    ]
+    lines += _table(["target", "min", "median", "max", "bound", ""], rows, "-:::::")
+    lines += ["", "## Repeated measurements", ""]
+    lines += _table(
+        ["what", "min", "median", "max", "n"], results["repeated_rows"], "-::::"
+    )
+    lines += ["", "## Single measurements (no target rests on them)", ""]
+    lines += _table(
+        ["what", "this checkout", f"baseline {results['baseline']}", "x"],
+        results["once_rows"],
+        "-:::",
+    )
+    if results["peer_rows"]:
+        lines += ["", "## Peers and the machine's reference (single measurements)", ""]
+        lines += _table(
+            ["what", "env steps/s or GFLOP/s", "ratio", "ratio"],
+            results["peer_rows"],
+            "-:::",
+        )
+    lines += [
+        "",
+        "## History (each run on its own machine; never divide across rows)",
+        "",
+    ]
+    head = ["date", "commit", "machine", "protocol", *TARGETS]
+    lines += _table(
+        head, history_rows(results["history"]), "-----" + ":" * (len(TARGETS) - 1)
+    )
     return "\n".join(lines) + "\n"
+
+
+def previous_history(path: Path) -> list[dict]:
+    """The history of the previous RESULTS.json (empty where there is none)."""
+    try:
+        return list(json.loads(path.read_text()).get("history", []))
+    except (OSError, ValueError):
+        return []
+
+
+# -- main ------------------------------------------------------------------------------
+
+PROTOCOL_VERSION = 2  # 1: the throughput issue's (random starts, 20-step best-of-3)
+
+
+def run_all(args) -> dict:
+    results: dict = {
+        "machine": dict(machine(), load_at_start=load()),
+        "versions": versions(),
+        "commit": git("rev-parse", "--short", "HEAD"),
+        "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "baseline": None,
+        "reference": None,
+        "protocol_version": PROTOCOL_VERSION,
+        "repeats": args.repeats,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
+    log = Log()
+    roots = {"today": ROOT}
+    if not args.no_baseline:
+        roots["baseline"] = worktree(args.baseline)
+        results["baseline"] = git("rev-parse", "--short", args.baseline)
+        roots["reference"] = worktree(args.reference)
+        results["reference"] = git("rev-parse", "--short", args.reference)
+    reps = []
+    for r in range(args.repeats):
+        print(f"repeat {r + 1} of {args.repeats}", flush=True)
+        reps.append(repeat(log, args, roots, r))
+    print("single measurements", flush=True)
+    one = once(log, args, roots)
+    one["env_standing_once"] = reps[0]["env_standing"]
+    results["machine"]["load_at_end"] = load()
+    results["targets"] = targets(reps)
+    results["repeated_rows"] = repeated_rows(reps)
+    results["once_rows"] = once_rows(one, args.at)
+    results["peer_rows"] = peer_rows(one)
+    results["log"] = log.entries
+    return results
+
+
+def worker(spec: str) -> None:
+    """Run one measurement (a JSON {"kind": ..., **kwargs}) and print its JSON."""
+    import jax
+
+    import a4wd_jax
+
+    kw = json.loads(spec)
+    out = bm.MEASURES[kw.pop("kind")](**kw)
+    out["package"] = str(Path(a4wd_jax.__file__).resolve().parent)
+    out["devices"] = [str(d) for d in jax.devices()]
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def _parse_sets(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects key=value, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--worker", help=argparse.SUPPRESS)
-    p.add_argument("--envs", type=int, nargs="+", default=[1, 64, 512, 2048, 8192])
-    p.add_argument("--cars", nargs="+", default=["active", "passive"])
     p.add_argument(
-        "--at", type=int, default=2048, help="envs of the side-by-side parts"
+        "--only", choices=sorted(bm.MEASURES), help="run one measurement here"
     )
-    p.add_argument("--steps", type=int, default=20, help="agent steps per timed call")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--only's arguments, e.g. car=active envs=2048",
+    )
+    p.add_argument("--at", type=int, default=2048, help="envs of the env rows")
+    p.add_argument(
+        "--envs",
+        type=int,
+        nargs="*",
+        default=[64, 512],
+        help="more env counts, measured once",
+    )
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=bm.EPISODE_STEPS,
+        help="untimed agent steps before the timed ones (one episode)",
+    )
+    p.add_argument("--steps", type=int, default=2000, help="timed agent steps per env")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--cores", type=int, default=min(os.cpu_count() or 1, 2))
     p.add_argument("--baseline", default=BASELINE)
-    p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--reference", default=REFERENCE)
+    p.add_argument(
+        "--no-baseline", action="store_true", help="no baseline, no reference"
+    )
     p.add_argument("--no-torcs", action="store_true")
-    p.add_argument("--torcs-laps", type=int, default=20)
+    p.add_argument("--torcs-laps", type=int, default=10)
     p.add_argument("--no-train", action="store_true")
     p.add_argument("--no-brax", action="store_true")
-    p.add_argument("--no-matmul", action="store_true")
     p.add_argument("--brax-iterations", type=int, default=6)
     p.add_argument("--no-sb3", action="store_true")
     p.add_argument("--sb3-envs", type=int, default=24, help="SB3's envs (the paper's)")
-    p.add_argument("--sb3-iterations", type=int, default=2)
-    p.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    p.add_argument(
-        "--train-steps",
-        nargs="+",
-        default=[],
-        metavar="PRESET=STEPS",
-        help=f"env steps of each end-to-end training run (default {TRAIN_STEPS})",
-    )
     p.add_argument(
         "--out",
         default=str(BENCH / "RESULTS"),
         help="results path without suffix (.md and .json are written)",
     )
     args = p.parse_args()
-    try:
-        args.train_steps = {
-            k: int(v) for k, v in (item.split("=", 1) for item in args.train_steps)
-        }
-    except ValueError:
-        p.error("--train-steps expects PRESET=STEPS, e.g. paper=245760")
     if args.worker:
         worker(args.worker)
         return
-    if shutil.which("taskset") is None:
-        sys.exit("taskset (util-linux) is needed for the per-core measurement")
+    if args.only:
+        print(json.dumps(bm.MEASURES[args.only](**_parse_sets(args.set)), indent=1))
+        return
+    if args.repeats < 3:
+        print(f"note: {args.repeats} repeats: no target can be called met (3 needed)")
+    out = Path(args.out)
+    history = previous_history(out.with_suffix(".json"))
     results = run_all(args)
+    results["history"] = [*history, history_entry(results)]
     text = markdown(results)
     print()
     print(text)
-    out = Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(results, indent=1, allow_nan=False))
     out.with_suffix(".md").write_text(text)
     print(f"written: {out.with_suffix('.md')}, {out.with_suffix('.json')}")
