@@ -102,51 +102,42 @@ class EpisodeWrapper(Wrapper):
 def reset_where_done(reset, done, keys, current, capacity: int):
     """Fresh starts for the finished envs only: ``current`` with those rows replaced.
 
-    ``reset(keys [K]) -> (pipeline_state, obs)`` of K envs. The first ``capacity``
-    finished envs (in index order) are reset from their own keys, as a reset of the
-    whole batch would reset them, and scattered back; on a step where more than
-    ``capacity`` envs finished, the whole batch is reset and selected with ``done``.
-    Either way env i's new start is ``reset(keys[i])`` and the other envs keep
-    ``current``: the same states as resetting the whole batch, at K / N of the cost
-    on most steps.
+    ``reset(keys [K]) -> (pipeline_state, obs)`` of K envs. The finished envs are
+    reset ``capacity`` at a time (in index order), each from its own key, and
+    scattered back; a while loop takes another K while any are left, so a step
+    where more than K finished (every env, at worst) reuses the same reset of K
+    envs. The program holds that one reset (with its lidar scan), not a second one
+    of the whole batch. Either way env i's new start is ``reset(keys[i])`` and the
+    other envs keep ``current``: the states of resetting the whole batch and
+    selecting with ``done``, at K / N of the cost on most steps.
 
     Args:
       reset: batched reset of ``(pipeline_state, obs)`` from a batch of keys.
       done: [N] bool. keys: [N] keys. current: the batch's (pipeline_state, obs).
-      capacity: K, the finished envs reset without a whole-batch reset.
+      capacity: K, the finished envs reset per round.
     """
     n = done.shape[0]
 
-    def where_done(new, old):
-        mask = jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim))
-        return jnp.where(mask, new, old)
-
-    def whole(_):
-        return jax.tree_util.tree_map(where_done, reset(keys), current)
-
-    def some(_):
-        (idx,) = jnp.nonzero(done, size=capacity, fill_value=n)
+    def body(carry):
+        state, left = carry
+        (idx,) = jnp.nonzero(left, size=capacity, fill_value=n)
         fresh = reset(keys[jnp.minimum(idx, n - 1)])
         # Slots past the finished envs hold index n: dropped by the scatter.
-        return jax.tree_util.tree_map(
-            lambda old, new: old.at[idx].set(new, mode="drop"), current, fresh
+        state = jax.tree_util.tree_map(
+            lambda old, new: old.at[idx].set(new, mode="drop"), state, fresh
         )
+        return state, left.at[idx].set(False, mode="drop")
 
-    def none(_):
-        return current
-
-    count = jnp.sum(done)
-    branch = jnp.where(count == 0, 0, jnp.where(count <= capacity, 1, 2))
-    return jax.lax.switch(branch, (none, some, whole), None)
+    return jax.lax.while_loop(lambda c: c[1].any(), body, (current, done))[0]
 
 
 class AutoResetWrapper(Wrapper):
     """Resets each finished env afresh (new key) and keeps ``info["final_obs"]``.
 
     Each env's key lives in ``info["rng"]``; it is split on every step, one half for
-    a possible reset. Only the finished envs are reset (:func:`reset_where_done`: up
-    to ``reset_capacity`` of them, default N / 16, without touching the others, the
-    whole batch on the rare steps where more finish), and ``pipeline_state`` and
+    a possible reset. Only the finished envs are reset (:func:`reset_where_done`:
+    ``reset_capacity`` of them at a time, default N / 16, without touching the
+    others; more rounds on the rare steps where more finish), and ``pipeline_state`` and
     ``obs`` are replaced where ``done``. ``info["final_obs"]`` is the observation the
     env reached on this step, before any reset (equal to ``obs`` where not done).
 

@@ -208,3 +208,29 @@ def test_scan_episode_hands_each_step_its_key_and_holds_after_the_end():
         np.testing.assert_allclose(obs[i], state.obs, rtol=1e-5, atol=1e-9)
         state = step(state, act(state, key))
         np.testing.assert_allclose(s[i], float(state.pipeline_state.s), rtol=1e-6)
+
+
+def test_a_random_start_step_holds_one_reset_program(monkeypatch):
+    """The auto-reset step of random starts holds the env's step and one reset of K
+    envs: two lidar scans in its program (the whole-batch case runs the same reset
+    in more rounds), where a standing start (its first state reused) holds one."""
+    from a4wd_jax import lidar
+
+    traced = []
+    original = lidar.scan_batch
+
+    def counting(*args, **kwargs):
+        traced.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(lidar, "scan_batch", counting)
+    counts = {}
+    for start in ("standing", "random"):
+        env = W.wrap(E.make_env(start=start), 16)
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        traced.clear()
+        jax.make_jaxpr(env.step)(state, jnp.zeros((16, env.action_size)))
+        counts[start] = len(traced)
+    # Each scan under vmap traces scan_batch for the same number of calls.
+    assert counts["standing"] > 0
+    assert counts["random"] == 2 * counts["standing"], counts
