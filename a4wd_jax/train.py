@@ -35,6 +35,7 @@ import math
 import signal
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -155,6 +156,54 @@ class Trainer(PolicyEvaluator):
             return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
         return jax.tree_util.tree_map_with_path(spec, shapes)
+
+    def compile_programs(self, state=None) -> dict:
+        """Compile the run's programs together before the first call of any.
+
+        Each program (the initial state, where ``state`` is None; the training
+        iteration; the evaluation's laps) is traced and lowered here in turn and
+        compiled in a thread of its own as soon as it is lowered: XLA's compiler
+        releases Python's lock, so on two cores two programs compile at once and
+        the next one is traced meanwhile. JAX keeps each compiled program for the
+        calls that follow with the same shapes and shardings, so none compiles
+        again: a fresh run's are those of `init`'s output (``jax.eval_shape``),
+        a resumed run passes its restored ``state``. The programs are those of the
+        calls, compiled as they would be: nothing computed changes.
+
+        Returns:
+          {program: {"trace_lower_s", "compile_s"}, "wall_s": from the first
+          trace to the last compile's end}.
+        """
+        key = jax.random.PRNGKey(0)
+        programs = []
+        if state is None:
+            state = jax.eval_shape(self._init_state, key)
+            programs.append(("init", self._init, (key,)))
+        cap = ppo.std_cap(jnp.asarray(0, jnp.float32), self.config)
+        evaluation = (state.params, state.obs_stats, cap, key)
+        programs += [
+            ("iteration", self._chunk, (state,)),
+            ("evaluation", self._eval_policy, evaluation),
+        ]
+        times: dict = {}
+
+        def compile_one(name, lowered):
+            t0 = time.perf_counter()
+            lowered.compile()
+            times[name]["compile_s"] = time.perf_counter() - t0
+
+        start = time.perf_counter()
+        with ThreadPoolExecutor(len(programs)) as pool:
+            futures = []
+            for name, fn, args in programs:
+                t0 = time.perf_counter()
+                lowered = fn.lower(*args)
+                times[name] = {"trace_lower_s": time.perf_counter() - t0}
+                futures.append(pool.submit(compile_one, name, lowered))
+            for f in futures:
+                f.result()
+        times["wall_s"] = time.perf_counter() - start
+        return times
 
     def run(self, ts: ppo.TrainState):
         """``iterations_per_call`` iterations in one compiled call.
@@ -420,6 +469,21 @@ class Stop:
         )
 
 
+def _compile_together(trainer: Trainer, state) -> None:
+    """`Trainer.compile_programs` on one device (where the calls' shardings are
+    known ahead), with one line of compile times; elsewhere each program
+    compiles on its first call."""
+    if trainer.mesh.devices.size > 1 or jax.process_count() > 1:
+        return
+    t = trainer.compile_programs(state)
+    parts = ", ".join(
+        f"{k} {v['trace_lower_s'] + v['compile_s']:.1f} s"
+        for k, v in t.items()
+        if isinstance(v, dict)
+    )
+    print(f"compiled: {parts} (traced, lowered and compiled; {t['wall_s']:.1f} s wall)")
+
+
 def _train(config, run, resume, progress, stop, trainer, command, overwrite):
     """:func:`train` in a run directory that this process holds."""
     eval_steps = None
@@ -427,11 +491,13 @@ def _train(config, run, resume, progress, stop, trainer, command, overwrite):
         if overwrite:
             raise rundir.RunDirError("--overwrite cannot be used with --resume")
         ts, exploited, eval_steps, best_time = restore(trainer, run, command)
+        _compile_together(trainer, ts)
         log = MetricsLog(run.path, keep_steps=int(ts.env_steps))
         last_good = run / rundir.CHECKPOINT
         best = {"lap_time": best_time}
     else:
         run.create(config, command, overwrite)
+        _compile_together(trainer, None)
         ts = trainer.init(config.seed)
         exploited = no_evaluation(trainer.env.action_names)
         log = MetricsLog(run.path)

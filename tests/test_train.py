@@ -261,3 +261,37 @@ def test_two_processes_train_as_one_process_on_two_devices(oval, tmp_path):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-6, err_msg=key)
     # Only process 0 wrote the run directory; both processes finished it.
     assert all("done: 1024 env steps" in log for log in logs)
+
+
+def test_programs_compiled_together_are_not_compiled_again(oval, tmp_path, caplog):
+    """`Trainer.compile_programs` compiles init, the iteration and the evaluation
+    ahead; a fresh run's calls then find them compiled: JAX logs no compilation
+    of those three programs."""
+    import logging
+
+    config = tiny(oval, num_envs=8, rollout_steps=8, minibatch_size=32)
+    trainer = train.Trainer(config)
+    times = trainer.compile_programs()
+    assert set(times) == {"init", "iteration", "evaluation", "wall_s"}
+    names = ("jit(_init_state)", "jit(chunk)", "jit(_policy_laps)")
+
+    def compiled_names():
+        return [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        ts = trainer.init(0)
+        ts, _ = trainer.run(ts)
+        trainer.evaluate_policy(ts.params, ts.obs_stats, env_steps=int(ts.env_steps))
+    again = [
+        m
+        for m in compiled_names()
+        if any(m.startswith(f"Compiling {n}") for n in names)
+    ]
+    assert again == [], again
+    # A compile log does name these programs (the check above can see them): a
+    # new trainer's first call compiles its iteration.
+    caplog.clear()
+    other = train.Trainer(config)
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        other.run(other.init(0))
+    assert any(m.startswith("Compiling jit(chunk)") for m in compiled_names())
