@@ -1,6 +1,7 @@
 """The throughput benchmark's analytic parts (its timings are never asserted)."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -200,3 +201,22 @@ def test_network_flops_agree_with_xlas_own_count():
         # Backward: about two forward passes (weight and input gradients).
         backward = grad["flops"] / n - per_sample
         assert 1.8 * analytic <= backward <= 2.3 * analytic, (preset, backward)
+
+
+def test_a_protocol_1_results_file_becomes_one_history_line(tmp_path):
+    old = {
+        "date": "2026-12-18",
+        "commit": "67799fc",
+        "machine": {"cpu": "AMD EPYC", "cores": 2, "platform": "P1", "load": [1]},
+        "table": [
+            ["lidar scans/s, 2048 cars", "747,137", "147,138", "5.08"],
+            ["ours (2048 envs, one process) / TORCS per machine", "4.94", "", ""],
+        ],
+    }
+    path = tmp_path / "RESULTS.json"
+    path.write_text(json.dumps(old))
+    (line,) = bench_run().previous_history(path)
+    assert line["protocol"] == 1 and line["commit"] == "67799fc"
+    assert line["machine"] == {"cpu": "AMD EPYC", "cores": 2, "platform": "P1"}
+    assert line["medians"] == {"env_vs_torcs": 4.94, "lidar": 5.08}
+    assert bench_run().previous_history(tmp_path / "missing.json") == []

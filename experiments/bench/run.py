@@ -400,7 +400,7 @@ def targets(reps: list[dict]) -> dict:
     return out
 
 
-def repeated_rows(reps: list[dict]) -> list[list[str]]:
+def repeated_rows(reps: list[dict], at: int = 2048) -> list[list[str]]:
     """Rows of the repeated measurements: what, min, median, max (n repeats)."""
 
     def series(name, key):
@@ -420,11 +420,11 @@ def repeated_rows(reps: list[dict]) -> list[list[str]]:
             )
 
     row(
-        "env agent steps/s, active, 2048 envs, standing starts",
+        f"env agent steps/s, active, {at} envs, standing starts",
         series("env_standing", "agent_steps_per_s"),
     )
     row(
-        "env agent steps/s, active, 2048 envs, random starts",
+        f"env agent steps/s, active, {at} envs, random starts",
         series("env_random", "agent_steps_per_s"),
     )
     row(
@@ -458,9 +458,9 @@ def repeated_rows(reps: list[dict]) -> list[list[str]]:
             ],
             "{:.2f}",
         )
-    row("lidar scans/s, 2048 cars", series("lidar", "scans_per_s"))
+    row(f"lidar scans/s, {at} cars", series("lidar", "scans_per_s"))
     row(
-        f"lidar scans/s, 2048 cars, baseline {BASELINE}",
+        f"lidar scans/s, {at} cars, baseline {BASELINE}",
         series("lidar_baseline", "scans_per_s"),
     )
     row("compile s, cpu preset, all programs", series("compile", "total_s"), "{:.1f}")
@@ -547,6 +547,7 @@ def once_rows(one: dict, at: int) -> list[list[str]]:
 def peer_rows(one: dict) -> list[list[str]]:
     """brax, SB3 and the matmul reference against ours: raw rates and per FLOP."""
     rows = []
+    ours_envs = (one.get("loop_paper") or {}).get("spec", {}).get("envs")
     ours = (one.get("loop_paper") or {}).get("env_steps_per_s")
     ours_f = bm.network_flops("paper")["flops_per_env_step"]
     brax = one.get("brax")
@@ -574,7 +575,7 @@ def peer_rows(one: dict) -> list[list[str]]:
                 f"{sb3['rollout_s_per_iteration']:.1f} s, "
                 f"update {sb3['update_s_per_iteration']:.1f} s",
                 f"{sps:,.0f}",
-                f"ours (2048 envs) / SB3 {ours / sps:.2f}",
+                f"ours ({ours_envs} envs) / SB3 {ours / sps:.2f}",
                 f"ours at SB3's layout / SB3 {same / sps:.2f}" if same else "",
             ]
         )
@@ -642,7 +643,9 @@ def same_machine(a: dict, b: dict) -> bool:
 
 
 def _table(head: list[str], rows: list[list[str]], align: str) -> list[str]:
-    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(align) + " |"]
+    """A markdown table; ``align`` has one letter per column: l(eft) or r(ight)."""
+    rule = ["---:" if a == "r" else "---" for a in align]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(rule) + " |"]
     return lines + ["| " + " | ".join(r) + " |" for r in rows]
 
 
@@ -679,42 +682,67 @@ def markdown(results: dict) -> str:
         ]
         for t in results["targets"].values()
     ]
-    lines += _table(["target", "min", "median", "max", "bound", ""], rows, "-:::::")
+    lines += _table(["target", "min", "median", "max", "bound", ""], rows, "lrrrrl")
     lines += ["", "## Repeated measurements", ""]
     lines += _table(
-        ["what", "min", "median", "max", "n"], results["repeated_rows"], "-::::"
+        ["what", "min", "median", "max", "n"], results["repeated_rows"], "lrrrr"
     )
     lines += ["", "## Single measurements (no target rests on them)", ""]
     lines += _table(
         ["what", "this checkout", f"baseline {results['baseline']}", "x"],
         results["once_rows"],
-        "-:::",
+        "lrrr",
     )
     if results["peer_rows"]:
         lines += ["", "## Peers and the machine's reference (single measurements)", ""]
         lines += _table(
             ["what", "env steps/s or GFLOP/s", "ratio", "ratio"],
             results["peer_rows"],
-            "-:::",
+            "lrrr",
         )
     lines += [
         "",
         "## History (each run on its own machine; never divide across rows)",
         "",
+        "The medians of each run's target ratios; protocol 1's are single samples "
+        "of its own definitions (TORCS with its start-up, random starts, best of 3 "
+        "calls of 20 steps), not comparable with protocol 2's.",
+        "",
     ]
     head = ["date", "commit", "machine", "protocol", *TARGETS]
-    lines += _table(
-        head, history_rows(results["history"]), "-----" + ":" * (len(TARGETS) - 1)
-    )
+    lines += _table(head, history_rows(results["history"]), "llll" + "r" * len(TARGETS))
     return "\n".join(lines) + "\n"
 
 
 def previous_history(path: Path) -> list[dict]:
-    """The history of the previous RESULTS.json (empty where there is none)."""
+    """The history of the previous RESULTS.json (empty where there is none). A
+    file of protocol 1 (no history of its own) becomes one line: its machine and
+    its own ratios, which protocol 1 defined differently (TORCS with start-up,
+    one sample each)."""
     try:
-        return list(json.loads(path.read_text()).get("history", []))
+        old = json.loads(path.read_text())
     except (OSError, ValueError):
         return []
+    if "history" in old:
+        return list(old["history"])
+    rows = {r[0]: r for r in old.get("table", [])}
+    medians = {}
+    env = rows.get("ours (2048 envs, one process) / TORCS per machine")
+    lidar = rows.get("lidar scans/s, 2048 cars")
+    if env:
+        medians["env_vs_torcs"] = float(env[1])
+    if lidar and lidar[3] != "-":
+        medians["lidar"] = float(lidar[3])
+    keys = ("cpu", "cores", "platform")
+    return [
+        {
+            "date": old.get("date", "?"),
+            "commit": old.get("commit", "?"),
+            "machine": {k: old.get("machine", {}).get(k) for k in keys},
+            "protocol": 1,
+            "medians": medians,
+        }
+    ]
 
 
 # -- main ------------------------------------------------------------------------------
@@ -750,7 +778,7 @@ def run_all(args) -> dict:
     one["env_standing_once"] = reps[0]["env_standing"]
     results["machine"]["load_at_end"] = load()
     results["targets"] = targets(reps)
-    results["repeated_rows"] = repeated_rows(reps)
+    results["repeated_rows"] = repeated_rows(reps, args.at)
     results["once_rows"] = once_rows(one, args.at)
     results["peer_rows"] = peer_rows(one)
     results["log"] = log.entries
