@@ -238,10 +238,18 @@ def train_loop(preset: str, envs: int, iterations: int) -> dict:
 
 
 def compile_times(preset: str, envs: int) -> dict:
-    """Seconds to trace and lower, and to compile, each program a training run of
-    ``preset`` compiles: the initial state (reset and stagger), the training
-    iteration, and the evaluation's laps (``_eval_policy``), as
-    ``python -m a4wd_jax.train`` compiles them on a cold start (no cache)."""
+    """Seconds to trace, lower and compile the programs a fresh training run of
+    ``preset`` compiles before it trains: the initial state (reset and stagger),
+    the training iteration and the evaluation's laps, on a cold start (no cache).
+
+    ``total_s`` is the wall time of building the trainer and compiling them, as
+    ``python -m a4wd_jax.train`` spends it: where the checkout has
+    ``Trainer.compile_programs`` (the programs compiled together, in threads),
+    its wall time; else the sum of each program lowered and compiled in turn, as
+    its first call would (``sum_s``; the initial state's own run left out). The
+    per-program seconds are each program's own (``trace_lower_s``,
+    ``compile_s``; compiles in threads overlap).
+    """
     import jax
     import jax.numpy as jnp
 
@@ -252,22 +260,36 @@ def compile_times(preset: str, envs: int) -> dict:
     t0 = time.perf_counter()
     trainer = train.Trainer(config)
     out: dict = {"build_s": time.perf_counter() - t0}
-    key = jax.random.PRNGKey(0)
+    if hasattr(trainer, "compile_programs"):
+        parts = trainer.compile_programs()
+        out["init"], out["iteration"] = parts["init"], parts["iteration"]
+        out["eval"] = parts["evaluation"]
+        out["together"] = True
+        out["total_s"] = out["build_s"] + parts["wall_s"]
+    else:
+        key = jax.random.PRNGKey(0)
 
-    def timed(name, fn, *args):
-        t0 = time.perf_counter()
-        lowered = fn.lower(*args)
-        t1 = time.perf_counter()
-        compiled = lowered.compile()
-        out[name] = {"trace_lower_s": t1 - t0, "compile_s": time.perf_counter() - t1}
-        return compiled
+        def timed(name, fn, *args):
+            t1 = time.perf_counter()
+            lowered = fn.lower(*args)
+            t2 = time.perf_counter()
+            compiled = lowered.compile()
+            out[name] = {
+                "trace_lower_s": t2 - t1,
+                "compile_s": time.perf_counter() - t2,
+            }
+            return compiled
 
-    ts = timed("init", trainer._init, key)(key)
-    timed("iteration", trainer._chunk, ts)
-    timed("eval", trainer._eval_policy, ts.params, ts.obs_stats, jnp.float32(1), key)
-    out["total_s"] = out["build_s"] + sum(
+        ts = timed("init", trainer._init, key)(key)
+        cap = jnp.float32(1)
+        timed("iteration", trainer._chunk, ts)
+        timed("eval", trainer._eval_policy, ts.params, ts.obs_stats, cap, key)
+        out["together"] = False
+    out["sum_s"] = sum(
         v["trace_lower_s"] + v["compile_s"] for v in out.values() if isinstance(v, dict)
     )
+    if not out["together"]:  # in turn: the sum (the initial state's run left out)
+        out["total_s"] = out["build_s"] + out["sum_s"]
     return out
 
 

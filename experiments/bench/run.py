@@ -463,10 +463,19 @@ def repeated_rows(reps: list[dict], at: int = 2048) -> list[list[str]]:
         f"lidar scans/s, {at} cars, baseline {BASELINE}",
         series("lidar_baseline", "scans_per_s"),
     )
-    row("compile s, cpu preset, all programs", series("compile", "total_s"), "{:.1f}")
+    row(
+        "compile s, cpu preset, wall (build + all programs)",
+        series("compile", "total_s"),
+        "{:.1f}",
+    )
     row(
         f"compile s, cpu preset, reference {REFERENCE}",
         series("compile_reference", "total_s"),
+        "{:.1f}",
+    )
+    row(
+        "compile s, cpu preset, the programs' own seconds summed (they overlap here)",
+        series("compile", "sum_s"),
         "{:.1f}",
     )
     for part in ("init", "iteration", "eval"):
