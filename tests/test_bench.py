@@ -109,12 +109,14 @@ def _made_up_repeat(env, torcs, compile_now, compile_ref):
         "lidar_baseline": {"scans_per_s": 100_000.0},
         "compile": {
             "total_s": compile_now,
+            "sum_s": 9.0,
             "init": part,
             "iteration": part,
             "eval": part,
         },
         "compile_reference": {
             "total_s": compile_ref,
+            "sum_s": 9.0,
             "init": part,
             "iteration": part,
             "eval": part,
