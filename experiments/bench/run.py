@@ -305,8 +305,11 @@ def repeat(log: Log, args, roots: dict, r: int) -> dict:
         return got.get(a), got.get(b)
 
     out: dict = {}
+    if r % 2:  # TORCS and the env row, back to back, in turns
+        out["torcs"] = None if args.no_torcs else torcs_repeat(log, args)
     out["env_standing"] = log.measure("env standing", ROOT, env_spec(args))
-    out["torcs"] = None if args.no_torcs else torcs_repeat(log, args)
+    if not r % 2:
+        out["torcs"] = None if args.no_torcs else torcs_repeat(log, args)
     out["env_random"] = log.measure("env random", ROOT, env_spec(args, start="random"))
     spec = dict(env_spec(args), kind="env_per_core")
     out["per_core"] = per_core(log, ROOT, spec, args.cores)
