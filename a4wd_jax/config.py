@@ -33,7 +33,9 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
+from a4wd_jax import car_torcs, cars
 from a4wd_jax.cars import KINDS as CAR_KINDS
 from a4wd_jax.distributions import BRAX_MIN_STD, GAUSSIAN, check_kind
 
@@ -52,6 +54,9 @@ class TrainConfig:
     car: str = "active"  # "active" | "passive" | "fixed_split" (a4wd_jax.cars.KINDS)
     track: str = "brondehach"  # shipped name or a path to a TORCS XML / TUMFTM CSV
     skid_factor: float = 0.0  # [-] TORCS tyre skid factor (0 = "pro")
+    # A TORCS car file whose figures replace car7-trb1's (`car_torcs.read_car`;
+    # car7's fill what it lacks); "" is car7-trb1.
+    car_file: str = ""
     start: str = "standing"  # env start: "standing" | "random"
     finish_distance: float = 3900.0  # [m] episode distance of the finish (paper)
     time_limit: float = 150.0  # [s] episode time limit (truncation)
@@ -128,15 +133,29 @@ class TrainConfig:
     @property
     def env_options(self) -> dict:
         """The keyword arguments of ``env.make_env`` this config sets: the one
-        place that maps a training config to its env (the trainer's and SB3's)."""
+        place that maps a training config to its env (the trainer's and SB3's).
+        With ``car_file``, ``car`` is a `cars.Car` built from that file's figures."""
         return {
-            "car": self.car,
+            "car": self.car_value() if self.car_file else self.car,
             "track": self.track,
             "skid_factor": self.skid_factor,
             "start": self.start,
             "finish_distance": self.finish_distance,
             "time_limit": self.time_limit,
         }
+
+    def car_value(self) -> cars.Car:
+        """The car this config trains, as one value: kind ``car`` with car7-trb1's
+        figures, or those of ``car_file`` (car7's filling what the file lacks).
+
+        Raises:
+          a4wd_jax.car_torcs.CarFileError (a ValueError): the file cannot be read.
+        """
+        if not self.car_file:
+            return cars.build(self.car, self.skid_factor)
+        figures, _ = car_torcs.read_car(self.car_file, fallback=cars.CAR7)
+        source = Path(self.car_file).name
+        return cars.build(self.car, self.skid_factor, figures, source=source)
 
     def check_types(self) -> TrainConfig:
         """Raise ValueError naming the first field whose value has the wrong type."""
@@ -229,6 +248,11 @@ class TrainConfig:
                 )
         if self.car not in CAR_KINDS:
             raise ValueError(f"car must be one of {list(CAR_KINDS)}, got {self.car!r}")
+        if self.car_file:  # read now, so a bad file stops the run before it starts
+            try:
+                self.car_value()
+            except car_torcs.CarFileError as e:
+                raise ValueError(f"car_file: {e}") from None
         if self.batch_size % self.minibatch_size:
             raise ValueError(
                 f"num_envs * rollout_steps = {self.batch_size} is not a multiple of "

@@ -254,3 +254,21 @@ def test_a_car_value_is_built_once_and_passed_down(monkeypatch):
     assert float(plan.peak_slip) == pytest.approx(envelopes.peak_slip(car.params))
     with pytest.raises(ValueError, match="skid_factor"):
         env_mod.make_env(car=car, skid_factor=0.3)
+
+
+def test_a_training_config_names_another_car_file(tmp_path):
+    """`TrainConfig.car_file`: the env of a config trains that file's car (here
+    pw-206wrc's 1,350 kg against car7's), and a bad file stops the config."""
+    from a4wd_jax import config as cfg
+    from a4wd_jax import make_env
+
+    path = shared_file("torcs", "pw-206wrc.xml")
+    for name in ("active", "passive"):
+        config = cfg.preset("tiny", car=name, car_file=str(path)).validate()
+        env = make_env(**config.env_options)
+        assert float(env.params.mass) == pytest.approx(1350.0)
+        assert env.car == name and env.action_size == cars.kind(name).action_size
+    default = make_env(**cfg.preset("tiny").env_options)
+    assert float(default.params.mass) == pytest.approx(cars.CAR7["mass"])
+    with pytest.raises(ValueError, match="car_file: .*no such file"):
+        cfg.preset("tiny", car_file=str(tmp_path / "none.xml")).validate()
