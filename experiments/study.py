@@ -523,9 +523,35 @@ EVAL_CODE = (
 )
 
 
+# The instruction set XLA's CPU backend compiles a re-drive for. A deterministic lap
+# is chaotic in the last ulp, and XLA targets the host's own ISA: the campaign's
+# active seed-0 best policy, driven by one commit (44e409f) on one machine (AMD EPYC,
+# AVX2), left the road at 1,988 m natively, lapped in 92.91 s under AVX and in
+# 91.81 s under SSE4.2; the summary committed from an earlier machine read 91.83 s.
+# Re-drives pin the ISA that every machine seen so far has, so that a machine with
+# AVX-512 compiles them as an AVX2 one does (verified on AVX2 machines only).
+EVAL_XLA_FLAGS = "--xla_cpu_max_isa=AVX2"
+
+
+def pin_eval_isa() -> None:
+    """Add :data:`EVAL_XLA_FLAGS` to ``XLA_FLAGS``; before JAX starts its backend."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "pin_eval_isa: JAX's backend is already initialised; XLA_FLAGS would be "
+            "ignored (call it before the first computation)"
+        )
+    flags = os.environ.get("XLA_FLAGS", "")
+    if EVAL_XLA_FLAGS not in flags.split():
+        os.environ["XLA_FLAGS"] = f"{flags} {EVAL_XLA_FLAGS}".strip()
+
+
 def eval_key(export_dir: Path, policy: Path) -> str:
-    """SHA-256 over the policy file, the run's config.json and :data:`EVAL_CODE`."""
+    """SHA-256 over the policy file, the run's config.json, :data:`EVAL_CODE` and the
+    re-drive's XLA flags (:data:`EVAL_XLA_FLAGS`)."""
     h = hashlib.sha256()
+    h.update(EVAL_XLA_FLAGS.encode() + b"\0")
     package = REPO / "a4wd_jax"
     for path in (policy, export_dir / rundir.CONFIG, *(package / f for f in EVAL_CODE)):
         h.update(path.name.encode() + b"\0" + path.read_bytes())
@@ -552,6 +578,11 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
         summary = json.loads(cached.read_text())
         if summary.get("eval_key") == key:
             return summary
+    if EVAL_XLA_FLAGS not in os.environ.get("XLA_FLAGS", "").split():
+        raise RuntimeError(
+            f"policy_lap: re-drives run under XLA_FLAGS={EVAL_XLA_FLAGS!r} "
+            "(call pin_eval_isa() first; `study.py summarize` does)"
+        )
     from a4wd_jax.evaluate import evaluate
 
     tmp = out.with_name(out.name + ".tmp")
@@ -560,7 +591,7 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     where = export_dir.resolve()
     if where.is_relative_to(REPO):  # committed summaries name no machine's paths
         where = where.relative_to(REPO)
-    summary.update(run_dir=str(where), eval_key=key)
+    summary.update(run_dir=str(where), eval_key=key, machine=machine()["cpu"])
     summary = json_safe(summary)
     (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     shutil.rmtree(out, ignore_errors=True)
@@ -1114,6 +1145,20 @@ def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
     return out
 
 
+def drop_stale_figures(out: Path, figures: dict[str, str | list[str]]) -> list[Path]:
+    """Delete the PNGs under ``out`` (the study's own figure folder) that the report
+    just written did not draw, e.g. the laps of a car whose median-seed best policy
+    no longer finishes; return them."""
+    drawn = set()
+    for v in figures.values():
+        for f in [v] if isinstance(v, str) else v:
+            drawn.add((REPO / f).resolve())
+    stale = [f for f in sorted(out.rglob("*.png")) if f.resolve() not in drawn]
+    for f in stale:
+        f.unlink()
+    return stale
+
+
 def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
     """`a4wd_jax.report`'s figures of every car's median-seed best lap, overlaid
     (active first); the lines of RESULTS.md that show them."""
@@ -1128,6 +1173,7 @@ def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
         report = write_report(specs, out=os.path.relpath(out, REPO), labels=labels)
     rel = os.path.relpath(out, REPO / "experiments")
     figures = report["figures"]
+    drop_stale_figures(out, figures)
     names = [k for k in figures if k in ("gg", "phases") or k.startswith("lap_")]
     lines = [
         "Each car's median-seed best lap (" + ", ".join(labels) + "), by "
@@ -1357,6 +1403,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from a4wd_jax import xla_cache
 
+    if args.stage == "summarize":
+        pin_eval_isa()
     xla_cache.enable()
     if args.stage == "summarize":
         table = summarize_select()

@@ -4,6 +4,8 @@ run's milestones and the campaign's verdicts, on made-up runs worked out by hand
 import importlib.util
 import json
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -277,6 +279,13 @@ def test_policy_lap_is_evaluated_once_per_policy_config_and_code(
         return {"laps": [{"finished": True, "lap_time": math.nan}]}
 
     monkeypatch.setattr(a4wd_jax.evaluate, "evaluate", fake_evaluate)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    with pytest.raises(RuntimeError, match="xla_cpu_max_isa=AVX2"):
+        study.policy_lap(run, "best")  # a re-drive without the pinned ISA
+    assert calls == []
+    monkeypatch.setenv(
+        "XLA_FLAGS", f"--xla_cpu_multi_thread_eigen=false {study.EVAL_XLA_FLAGS}"
+    )
     first = study.policy_lap(run, "best")
     assert calls == ["best"] and first["laps"][0]["lap_time"] is None  # JSON-safe
     assert first["run_dir"] == str(run.resolve())  # outside the repository: absolute
@@ -290,6 +299,37 @@ def test_policy_lap_is_evaluated_once_per_policy_config_and_code(
     (run / "evaluation" / "best" / "lap_0.npz").unlink()
     study.policy_lap(run, "best")
     assert len(calls) == 4  # the lap file lost: evaluated again
+    monkeypatch.setattr(study, "EVAL_XLA_FLAGS", "--xla_cpu_max_isa=AVX")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX")
+    study.policy_lap(run, "best")
+    assert len(calls) == 5  # another pinned ISA: evaluated again
+
+
+def test_pin_eval_isa_adds_the_flag_once_and_only_before_the_backend_starts(study):
+    import jax.numpy as jnp
+
+    jnp.zeros(1).block_until_ready()  # this process's backend is running
+    with pytest.raises(RuntimeError, match="already initialised"):
+        study.pin_eval_isa()
+    code = (
+        "import os, sys; sys.path.insert(0, 'experiments'); import study; "
+        "os.environ['XLA_FLAGS'] = '--xla_cpu_multi_thread_eigen=false'; "
+        "study.pin_eval_isa(); study.pin_eval_isa(); print(os.environ['XLA_FLAGS'])"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = (
+        subprocess.run(
+            [sys.executable, "-c", code],
+            cwd=study.REPO,
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        .stdout.strip()
+        .splitlines()[-1]
+    )
+    assert out == "--xla_cpu_multi_thread_eigen=false --xla_cpu_max_isa=AVX2"
 
 
 def test_median_seed_lap_is_picked_per_car(study, tmp_path):
@@ -418,3 +458,21 @@ def test_levers_workers_split_the_runs(study, capsys):
     assert sorted(listed[0] + listed[1]) == sorted(every)
     with pytest.raises(SystemExit):
         study.main(["levers", "--list", "--worker", "2/2"])
+
+
+def test_stale_lap_figures_are_dropped_and_drawn_ones_kept(study, tmp_path):
+    (tmp_path / "turns").mkdir()
+    drawn = [tmp_path / "gg.png", tmp_path / "lap_PPO_passive_s2.png"]
+    turn = tmp_path / "turns" / "T1.png"
+    stale = [tmp_path / "lap_PPO_active_s2.png", tmp_path / "turns" / "T9.png"]
+    for f in [*drawn, turn, *stale]:
+        f.write_bytes(b"png")
+    (tmp_path / "analysis.json").write_text("{}")
+    figures = {
+        "gg": str(drawn[0]),
+        "lap_PPO_passive_s2": str(drawn[1]),
+        "turns": [str(turn)],
+    }
+    assert study.drop_stale_figures(tmp_path, figures) == sorted(stale)
+    assert all(f.exists() for f in [*drawn, turn, tmp_path / "analysis.json"])
+    assert not any(f.exists() for f in stale)
