@@ -3,63 +3,14 @@
 Pure numpy functions on a telemetry dict (the env's ``info["telemetry"]`` keys, one
 row per agent step, per-wheel arrays ``[..., 4]`` in the order FL, FR, RL, RR), so that
 they work on the output of :mod:`a4wd_jax.evaluate`, the training run's ``evals/`` and
-the scripted laps alike.
+the scripted laps alike. Main names: `combined_g` and `gg_envelope` (g-g),
+`detect_corners` and :data:`BRONDEHACH_TURNS` (brondehach's turns as the paper numbers
+them, frozen from the curvature by the procedure of the docs), `turn_windows`,
+`label_phases` and `phase_stats` (corner phases), `wheel_usage` and `finding_metrics`
+(the study's figures and findings), `analyse`, `save_telemetry` / `load_telemetry`.
 
-**Combined g** is ``sqrt(a_x^2 + a_y^2) / g`` with ``a_x``, ``a_y`` the car-frame
-specific forces (what an accelerometer reads; SPEC §4.2), ``g = 9.81 m/s^2``. The
-**GG envelope** is the largest combined g in each of ``bins`` equal direction bins of
-the acceleration vector (direction ``atan2(a_x, a_y)``: 0 = pure left, +90 deg = pure
-drive, -90 deg = pure braking); its area is that of the polygon through the bin
-maxima (a bin without samples contributes the origin), in g^2.
-
-**Turns of brondehach** (:data:`BRONDEHACH_TURNS`), numbered as the paper numbers them
-(SPEC §6). Procedure, run once and frozen here:
-
-1. :func:`detect_corners` with its defaults (curvature smoothed over 30 m, turning
-   where ``|k| > 1/250 1/m``, same-direction regions less than 40 m apart merged, at
-   least 0.35 rad of heading change) finds 13 curvature regions on the shipped track
-   (3919.3 m), ``(start, end)`` in m: 146-361 R, 551-677 R, 760-903 L, 1152-1325 L,
-   1959-2123 R, 2319-2382 R, 2446-2495 R, 2600-2659 R, 2729-2764 R, 2797-2866 R,
-   2951-3043 L, 3408-3556 R, 3609-3730 R.
-2. They are grouped into the corners of the Brands Hatch GP circuit in driving order
-   (clockwise): Paddock Hill Bend (T1, the fast right-hander, 146-361 m, SPEC's
-   "~180-300 m"), Druids (T2, the slow hairpin, 3.1 rad at 27 m radius, entered from
-   the braking zone near 520 m), Graham Hill Bend (T3, left, two apexes), Surtees (T4,
-   left), Hawthorn (T5), Westfield (T6, two apexes 64 m apart), Dingle Dell and Sheene
-   Curve (T7, three right-hand regions with a short left kink), Stirling's (T8, left),
-   Clearways (the second-to-last corner, label ``SL``) and Clark Curve (T9, the last
-   corner onto the start straight). The three medium corners T3, T4, T8 are the
-   three left-handers of 27-46 m minimum radius and 1.6-2.3 rad, which is why the
-   paper groups them; T5-T7 are the right-handers of the fast back section.
-   (The paper's text is not in this repository: the assignment of the regions between
-   T5 and T9 is ours, made from the circuit's layout; the curvature regions are not.)
-3. ``apex`` is where the 30 m-smoothed ``|k|`` peaks inside the range (the sharper
-   region of a merged corner).
-
-A turn's **analysis window** starts up to :data:`APPROACH` m before the curvature
-region (never before the previous turn's end), so that the braking zone is inside,
-and ends :data:`EXIT_RUN` m after it (never after the next turn's start).
-
-**Corner phases** (SPEC §6), per sample of a window, with the **driven apex** = the
-point of minimum speed inside the curvature region (where a driver's apex is; the
-geometric apex of the table is a property of the road, not of the lap):
-
-* braking: before the driven apex, ``a_x < -A_LONG`` and ``|a_x| >= |a_y|``;
-* turn-in: before the driven apex, ``a_x < -A_LONG`` and ``|a_y| > |a_x|`` (braking
-  while turning: the combined, trail-braking part of the entry);
-* mid-corner: inside the curvature region, ``|a_x| <= A_LONG`` and ``|a_y| >= A_LAT``
-  (lateral dominant, longitudinal small);
-* exit: after the driven apex, ``a_x > A_LONG``;
-* none: anything else (coasting on the approach, a straight).
-
-``A_LONG = 0.1 g`` lies above the deceleration of rolling resistance and of the drag
-at moderate speed and below any deliberate braking or driving; ``A_LAT = 0.3 g`` keeps
-straights and kinks out of the mid-corner statistics.
-
-**Torques.** The net wheel torque is ``drive_torque - brake_torque`` [N m] (the brake
-torque is a magnitude opposing the wheel's rotation; forwards it acts as a negative
-torque). In a right-hand turn the inside wheels are FR and RR, in a left-hand turn FL
-and RL.
+Details (combined g, the GG envelope, the turns' procedure, analysis windows, corner
+phases, torques): docs/analysis.md, "Definitions".
 """
 
 from __future__ import annotations

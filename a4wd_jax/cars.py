@@ -4,38 +4,15 @@
 (units converted to SI the way TORCS's ``GfParmGetNum`` does); every derived figure is
 computed below from them, following TORCS simuv2 (``shared/design/TORCS_PHYSICS.md``)
 and SPEC §3. ``tests/test_cars.py`` checks :data:`CAR7` against the XML file.
+:func:`active_4wd` (four wheel motors) and :func:`passive_4wd` (car7's engine and
+gearbox, our 4WD conversion) give the parameters. The car kinds (:data:`KINDS`,
+:func:`kind`, :class:`CarKind`: ``"active"``, ``"passive"`` and ``"fixed_split"``, SPEC
+§7's powertrain ablation, an action map on the active car by
+:func:`fixed_split_controls`) name what an agent drives; :func:`make` and
+:func:`controls` give a kind's parameters and controls, :func:`build` a whole `Car`.
 
-* :func:`active_4wd`: one wheel motor per wheel; the four motors' combined peak power is
-  the engine's peak power, each motor's peak torque a quarter of the first-gear wheel
-  torque (SPEC §1, §3).
-* :func:`passive_4wd`: car7-trb1's engine and six-speed gearbox, converted to 4WD with
-  a central viscous coupler (torque biases of TORCS's 4WD car pw-206wrc) and front and
-  rear limited-slip differentials with car7's rear settings (our conversion, SPEC §3).
-
-Three car kinds (:data:`KINDS`, :func:`kind`) name what an agent drives: its action
-and the physics under it.
-
-* ``"active"``: :func:`active_4wd`, action (steer, FL, FR, RL, RR);
-* ``"passive"``: :func:`passive_4wd`, action (steer, pedal);
-* ``"fixed_split"``: the powertrain ablation of SPEC §7 (issue 12): the active car's
-  four motors and four brakes driven by one pedal, action (steer, pedal). It is an
-  action map on the active car, not another car: :func:`fixed_split_controls` turns
-  (steer, pedal) into the active car's (steer, pedal, pedal, pedal, pedal), and
-  :func:`make` gives the active car's parameters. Pedal +1 is full motor torque on
-  every wheel, -1 full brake on every wheel, linear in between: driving, every motor
-  gives the same fraction of the torque available at its wheel's speed (equal torque
-  below the base speed); braking keeps the brakes' own front/rear ratio, 5848 N m
-  front to 2163 N m rear per wheel (73 % of the brake torque on the front axle,
-  TORCS's brake repartition 0.54 with car7's discs and pistons), so the fronts lock
-  first. Everything else (mass, tyres, aero, steering, motor limits) is the active
-  car's. The only difference from the active car is that the agent cannot split
-  torque between the wheels: trained like the other two, it separates what the
-  electric motors give (against the passive car) from what torque vectoring gives
-  (against the active car), which the study could not.
-
-Mass: 1150 kg, the car with driver and without fuel, for both cars (TORCS would add
-86 kg for a full tank, counting 1 kg per litre); the same mass keeps the comparison of
-the two powertrains fair, and it is the mass of TORCS's static loads and inertia.
+Details (figures, mass, the three kinds): docs/physics.md, "Model and sources" and
+"Three car kinds: active, passive and the fixed split".
 """
 
 from __future__ import annotations

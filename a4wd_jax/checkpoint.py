@@ -1,29 +1,18 @@
 """Checkpoints of a run: the whole training state, and policy exports.
 
-Two kinds of file, each one self-contained unit written atomically (a temporary file,
-flushed and fsynced, then renamed over the old one: `a4wd_jax.files`), so a crash
-at any moment leaves the previous complete file:
+Two kinds of file, each one self-contained unit written atomically (`a4wd_jax.files`),
+flax msgpack (no pickle) with a format number: ``checkpoint.msgpack``, the whole
+:class:`a4wd_jax.ppo.TrainState` and its metadata for ``--resume``, leaves keyed by
+their path in the state's pytree (`save_checkpoint`, `load_checkpoint`; the outputs of
+:data:`DERIVED` are not stored); and a **policy export** (``best_policy.msgpack``,
+``policy.msgpack``: what a deterministic lap needs and nothing else, keyed by name:
+the network parameters, the observation statistics, the distribution kind and a JSON
+metadata record; `export_policy`, `load_policy`). A file that does not fit the
+configuration is refused with the first mismatching key (`CheckpointError`); the
+first trainer's runs are read by :func:`load_legacy_checkpoint`. Which file of a run
+directory holds what is `a4wd_jax.rundir`'s.
 
-* ``checkpoint.msgpack``: the whole :class:`a4wd_jax.ppo.TrainState` (parameters,
-  optimizer, env states, observation statistics, RNG, counters) for ``--resume``, with
-  its metadata (iteration, env steps, the latest evaluation) in the same file. Leaves
-  are keyed by their path in the state's pytree (``params/params/Dense_0/kernel``,
-  ``env_state/info/rng``, ...), never by position. Outputs that every env step
-  recomputes from the state (``info/telemetry``, ``info/final_obs``:
-  :data:`DERIVED`) are not stored; they are restored as zeros.
-* a **policy export** (``best_policy.msgpack``, ``policy.msgpack``): what a
-  deterministic lap needs and nothing else, keyed by name, in one file: the network
-  parameters, the observation statistics (``normalize_obs``), the policy's distribution
-  kind and a JSON metadata record (env steps, iteration, lap time).
-
-Both are flax msgpack (no pickle) with a format number. A file whose names, shapes
-or dtypes do not match the configuration's is refused with the first mismatching key
-(in the state's order: parameters first). JSON inside is written with
-``allow_nan=False`` (NaN as null).
-Runs of the first trainer (``checkpoint.npz`` + ``checkpoint.json``, leaves by
-position) are still read by :func:`load_legacy_checkpoint`.
-This module reads and writes files given their paths; which file of a run directory
-holds what is `a4wd_jax.rundir`'s.
+Details: docs/training.md, "Checkpoint" and "policy export".
 """
 
 from __future__ import annotations

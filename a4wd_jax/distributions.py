@@ -1,54 +1,18 @@
 """Action distributions of the policy: what is sampled, stored, sent and scored.
 
-Every distribution here reads the policy network's raw head ``head [..., 2A]`` (see
-:class:`a4wd_jax.networks.ActorCritic`) and separates three things that PPO must not
-confuse:
+Every kind (:data:`KINDS`, ``TrainConfig.policy_dist``: ``clipped_gaussian``, SB3's
+and every preset's default; ``unclipped_gaussian``, an ablation only;
+``tanh_gaussian``; ``brax_tanh_normal``; ``beta``, Chou, Maturana and Scherer, ICML
+2017) reads the policy network's raw head ``head [..., 2A]`` (see
+:class:`a4wd_jax.networks.ActorCritic`) and keeps apart the **stored sample** ``x``
+(`sample`: what the rollout keeps for the log-probability ratio), the **env action**
+``a = to_action(x)`` (the car is driven by ``clip(a, -1, 1)`` and Eq. 2 is charged on
+``a``) and the **deterministic action** ``mode_action(head)`` (what evaluation laps
+drive); `log_prob`, `entropy` and `action_std` score them. Samples and actions are
+``[..., A]``, log-probabilities and entropies ``[...]``. Pure functions, jittable.
 
-* the **stored sample** ``x``: what the rollout keeps for the log-probability ratio;
-* the **env action** ``a = to_action(x)``: what the environment receives (the car is
-  driven by ``clip(a, -1, 1)`` and Eq. 2 is charged on ``a``);
-* the **deterministic action** ``mode_action(head)``: what evaluation laps drive.
-
-Kinds (``TrainConfig.policy_dist``):
-
-``clipped_gaussian`` (Stable-Baselines3's default, the study's trainer)
-    Diagonal Gaussian with a state-independent log-std. SB3's ``collect_rollouts``
-    (``on_policy_algorithm.py``) stores the unclipped sample for the log-probability
-    and sends ``clip(sample, low, high)`` to the env, so Eq. 2 never sees |a| > 1.
-    Deterministic action: ``clip(mean, -1, 1)``.
-``unclipped_gaussian`` (ablation only)
-    The same Gaussian, but the env receives the unclipped sample (this project's
-    first trainer did so; Eq. 2 taken literally then rewards |a| = 3, pulling the
-    means into saturation). Deterministic action: the mean itself (the env clips it
-    for the car and charges Eq. 2 on it, as that trainer's evaluation laps did).
-``tanh_gaussian`` (brax's squash and entropy estimate, SB3's spread)
-    ``a = tanh(u)``, ``u ~ N(mean, sigma)`` with sigma from the head's log-std half
-    (a state-independent parameter unless ``std_head="network"``; brax's own
-    distribution is ``brax_tanh_normal``). The pre-squash ``u`` is stored
-    (``atanh(+-1)`` is infinite). ``log p(a) = log N(u) - sum log(1 - tanh(u)^2)``
-    with the stable form ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2 u))``.
-    The squashed distribution's entropy has no closed form; as brax
-    (``NormalTanhDistribution.entropy``), it is estimated from one sample:
-    ``H(a) = H(u) + E[log |da/du|] ~ H(u) + sum log(1 - tanh(u_s)^2)`` with a fresh
-    ``u_s`` drawn by reparameterisation (so the estimate has a gradient). Using
-    ``H(u)`` instead would reward growing sigma, which squashes every sample to +-1
-    (bang-bang). Deterministic action: ``tanh(mean)``.
-``brax_tanh_normal`` (brax's ``NormalTanhDistribution``, its PPO's default)
-    ``tanh_gaussian`` with the scale taken from the network:
-    ``sigma = softplus(raw) + 0.001`` (brax's ``min_std``), ``raw`` the head's second
-    half, state-dependent. The same stored sample, log-probability, entropy estimate
-    and deterministic action as ``tanh_gaussian``.
-``beta`` (Chou, Maturana and Scherer, ICML 2017)
-    ``a = 2 x - 1``, ``x ~ Beta(alpha, beta)`` with ``alpha, beta = 1 + softplus(z)``
-    (state-dependent, both >= 1: unimodal, finite density at the bounds). Samples are
-    kept inside ``(eps, 1 - eps)``, ``eps = 1e-6``, so the log-density stays finite;
-    ``log p(a) = log Beta(x) - log 2`` and ``H(a) = H(x) + log 2`` per dimension.
-    The stored sample is ``a`` itself (inside (-1, 1)). Deterministic action: the
-    **mean** ``2 alpha / (alpha + beta) - 1`` (the mode is undefined at
-    alpha = beta = 1 and jumps to the bounds as alpha or beta approach 1).
-
-Shapes: ``head [..., 2A]``, samples and actions ``[..., A]``, log-probabilities and
-entropies ``[...]`` (summed over the action's components). Pure functions, jittable.
+Details (each kind's sample, action, log-probability, entropy and deterministic
+action): docs/training.md, "Action path".
 """
 
 from __future__ import annotations

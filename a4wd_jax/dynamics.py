@@ -1,40 +1,17 @@
 """Planar vehicle dynamics at 500 Hz: chassis, load transfer, wheel spin, integration.
 
-One physics step of :data:`DT` = 2 ms for ONE car, as a pure, branch-free, jittable and
-differentiable function; batch it with ``jax.vmap``. The model (SPEC §3) has 3 body
-degrees of freedom (x, y, yaw) + 4 wheel spins + the steering angle (+ the passive
-car's gearbox state).
-
-Sources: TORCS simuv2 1.3.7 (``car.cpp`` body integration, ``aero.cpp``/``wing.cpp``
-aerodynamics, ``wheel.cpp`` kinematics and rolling resistance, ``steer.cpp``), as
-summarised in ``shared/design/TORCS_PHYSICS.md`` §1, §3, §4, §7; quasi-static load
-transfer from Milliken & Milliken, "Race Car Vehicle Dynamics" ch. 18, with TORCS's
-levers.
-
+:func:`step` advances ONE car by :data:`DT` = 2 ms as a pure, branch-free, jittable
+and differentiable function; batch it with ``jax.vmap``, scan it with :func:`rollout`.
+Its inputs: :class:`VehicleParams`, :class:`VehicleState` (:func:`init_state`), the
+controls and a :class:`Surface`. The model (SPEC §3) has 3 body degrees of freedom
+(x, y, yaw) + 4 wheel spins + the steering angle (+ the passive car's gearbox state);
+sources: TORCS simuv2 1.3.7 (``shared/design/TORCS_PHYSICS.md`` §1, §3, §4, §7) and,
+for the load transfer, Milliken & Milliken, "Race Car Vehicle Dynamics" ch. 18.
 Frames and signs (SPEC §4.2): car frame x forward, y left, z up; yaw counter-clockwise
-positive; ``ax``, ``ay`` are the specific force an accelerometer at the CG reads
-(``dvx/dt - r vy``, ``dvy/dt + r vx``); wheels are a trailing axis of 4 in the order
-FL, FR, RL, RR.
+positive; wheels are a trailing axis of 4 in the order FL, FR, RL, RR.
 
-Integration:
-
-* wheel spin is linearly implicit: the tyre's longitudinal force is linearised in the
-  wheel speed (with its secant stiffness ``F(s) / s``), and the brake acts as Coulomb
-  friction solved exactly inside the same implicit step (a soft threshold), so brakes
-  stop a wheel and hold it locked but never spin it backwards. Explicit Euler at 2 ms
-  is unstable below ~11 m/s (SPEC §3);
-* slips are regularised with a speed ``slip_speed`` (``sqrt(v^2 + v_reg^2)`` in the
-  denominators) so that they stay finite at standstill and in pure sideways sliding,
-  and the stiff low-speed body modes stay stable with explicit body integration;
-* the body is integrated by semi-implicit Euler as in TORCS (velocity first, then the
-  position with the new velocity), with the car-frame velocity rotated exactly.
-
-Speed (issue 11): in float32 the sines, cosines and arctangents are the vectorisable
-polynomials of :mod:`a4wd_jax.tire` (within 1.5 ulp; XLA's CPU versions are scalar
-library calls), the steering needs five of them per car instead of 16 plus four
-tangents, sums over the wheels are written out, and the passive car's table lookups
-fuse (:func:`a4wd_jax.powertrain.interp`, :func:`a4wd_jax.powertrain.pick`). Float64
-runs the library functions.
+Details (equations, figures, integration, speed, simplifications, checks):
+docs/physics.md.
 """
 
 from __future__ import annotations

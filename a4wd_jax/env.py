@@ -1,59 +1,16 @@
 """Racing environment: observation, reward (paper Eq. 1-3), terminations, brax `Env`.
 
-One environment (one car on one track); batch it with ``jax.vmap`` or the wrappers of
-:mod:`a4wd_jax.wrappers`. Sources: Bári & Palkovics (2025), Table "Observation vector
-elements", Eq. 1-3 and Table "Parameters for the reward function"; SPEC §1 and §4.
-
+One environment (one car on one track): `make_env` builds a `RacingEnv` (a brax
+``Env`` and a pytree) from an `EnvConfig`; `reset` and `step` are the pure functions
+behind it. Batch it with ``jax.vmap`` or the wrappers of :mod:`a4wd_jax.wrappers`.
 One agent step (0.05 s) is a ``lax.scan`` of ``substeps`` = 25 physics steps of
 :data:`a4wd_jax.dynamics.DT` = 2 ms with the action held, then one Frenet projection of
-the CG, one lidar scan, the observation, the reward and the terminations.
+the CG, one lidar scan, the observation, the reward and the terminations. Sources:
+Bári & Palkovics (2025), Table "Observation vector elements", Eq. 1-3 and Table
+"Parameters for the reward function"; SPEC §1 and §4 (frames and signs: §4.2).
 
-Frames and signs (SPEC §4.2): x forward, y left, z up; yaw and ``angle`` counter-
-clockwise positive; ``angle = wrap(yaw - centre-line heading)``, positive when the car
-points left of the track direction; ``d`` is the CG's lateral offset from the centre
-line, + left; ``track_pos = d / half width`` (+1 left road edge, -1 right road edge);
-``ax``, ``ay`` are the specific force in the car frame averaged over the 25 physics
-steps (an accelerometer; ``ay > 0`` in a steady left turn).
-
-Readings of the paper's ambiguities (also in README "Environment"):
-
-* Eq. 2 is charged on the raw action received (|a| capped at 1e3 inside it); the car
-  is driven by ``clip(a, -1, 1)``; NaN/inf action entries count as 0 (both for Eq. 2
-  and for driving) and are counted in ``metrics["nonfinite_actions"]``. Taken
-  literally Eq. 2 is smallest at |a| = 3 (0 there, 0.04 at 0, 0.0178 at 1). It is
-  summed over the components of the action the agent sends: five for the active
-  car, two for the passive and the fixed-split car (whose pedal is then put on all
-  four wheels), as the study charged its two-action passive car.
-* "angle < 0" (turning back) is read as ``cos(angle) < 0``: the car points backwards.
-* "speed < 0" (progress backwards) is read as the speed along the track
-  ``ds/dt = (vx cos(angle) - vy sin(angle)) / (1 - curvature d)`` below
-  ``backwards_speed`` = -0.1 m/s, evaluated at the end of the agent step.
-* damage: a corner of the car's body (a ``body_length`` x ``body_width`` = 4.39 x 1.94 m
-  rectangle centred on the CG) lies beyond a barrier face (lateral offset larger than
-  ``barrier_left`` or smaller than ``-barrier_right`` at the CG's arc length).
-* low progress: more than ``low_progress_steps`` agent steps taken and the episode's
-  reward so far (progress minus action penalty, this step included) below 0.
-* when several terminations hold, one is reported (the 0/1 ``term_*`` flags are
-  exclusive) and its reward paid, in the priority finish, damage, off track, turning
-  back, backwards, low progress. A non-finite physics state overrides them all: the
-  car state is replaced by the previous (finite) one, progress and termination reward
-  are 0 and ``term_non_finite`` is set.
-* the surface under each wheel is chosen once per agent step (road, border or side
-  zone of the side the wheel is on, from the CG's ``d`` plus the wheel's lateral
-  offset in the track frame, at the CG's arc length) and held for the 25 substeps.
-* episode distance is the sum of Eq. 1's progress (so it counts from the episode's
-  start and is negative when reversing over the start line); it enters the
-  observation divided by the track length (``obs_distance_scale="track_length"``).
-* the lap time is interpolated inside the finishing agent step: the CG's positions at
-  the 25 substeps, projected on the centre-line tangent at the step's start, give the
-  progress of each substep up to a common factor, which the exact end-of-step
-  projection fixes; the crossing is then linear between two substeps.
-
-For brax's own trainer use ``episode_length=3000`` (150 s / 0.05 s, a lap takes longer
-than brax's default 1000 steps). brax's ``EpisodeWrapper`` recomputes
-``info["truncation"]`` from its own step counter and zeroes it where the env reports
-``done``, so hand the time limit to brax and give the env none:
-``make_env(time_limit=math.inf)``.
+Details (observation, action, reward, terminations, the readings of the paper's
+ambiguities, frames, telemetry, brax's trainer): docs/environment.md.
 """
 
 from __future__ import annotations

@@ -1,46 +1,18 @@
 """g-g-v envelopes (SPEC §7): what each car's own model holds in a quasi-steady state.
 
-**Envelope.** For each car, at each speed and lateral acceleration, the largest
+For each car, at each speed of `speed_grid` and lateral acceleration, the largest
 driving and braking longitudinal acceleration that the car's own model
 (:mod:`a4wd_jax.dynamics`: tyres, load transfer, aero, powertrain) holds in a
-quasi-steady state. Each point is a trim problem over the body slip ``beta``, the
-road-wheel steering angle, the four wheel slips and (pedal cars) the pedal, with the
-passive car's gear enumerated:
+quasi-steady state: a trim problem over the body slip, the road-wheel steering angle,
+the four wheel slips and (pedal cars) the pedal, with the passive car's gear
+enumerated, solved by SLSQP on Jacobians from ``jax.jacfwd`` in float64.
+`compute_envelope` trims a grid into an `Envelope`; `envelope(name)` computes a car's
+envelope once and caches it (looked up in memory, then in the tables shipped in
+``a4wd_jax/data``, then in ``$A4WD_CACHE``); `hold` drives the model at a trim point
+to check that it holds. The QSS lap built on it is `a4wd_jax.qss`'s.
 
-* the body moves at speed ``v`` with velocity ``v (cos beta, sin beta)`` in the car
-  frame and yaw rate ``r = a_n / v`` (the path turns with the body: ``beta``
-  constant); the accelerations along (``a_t``) and across (``a_n``) the path are the
-  model's body forces over the mass, rotated by ``beta``;
-* yaw acceleration 0 (``Mz = 0``);
-* the normal loads are the model's quasi-static loads at the trim's own body
-  accelerations (a fixed point, iterated);
-* each wheel spins in equilibrium with its torque: ``T_drive - T_brake = R F_x + I
-  omega a_t / v`` (the wheel-inertia term keeps the slips constant while the speed
-  changes: zero at ``a_t = 0``);
-* each wheel's torque is one the powertrain can give at that wheel speed: any torque
-  in ``[-T_brake,max, T_motor(omega)]`` per wheel for the active car; one pedal for
-  all four (``p T_motor(omega_i)`` or ``-p T_brake,i``) for the fixed split; for the
-  passive car the engine's torque at the gear's engine speed, the viscous coupler's
-  front share, the differentials open (equal torques on an axle, speed ratio within
-  the limited-slip limit) and the Coulomb brakes at ``-p T_brake``; its gear is
-  enumerated, keeping only a gear the automatic gearbox would hold;
-* every combined slip stays on the tyre's rising branch (below the peak of
-  :func:`a4wd_jax.tire.shape`), where a wheel's equilibrium under a fixed torque is
-  stable.
-
-The problems are solved by SQP (``scipy.optimize.minimize``, SLSQP) on values and
-Jacobians from ``jax.jacfwd`` of the model's own functions, in float64, with several
-starts (the neighbouring solution on the grid and two fresh ones). The lateral limit
-``a_y,max(v)`` is the largest ``a_n`` held at any ``a_t`` (in effect: coasting,
-where drag slows the car and the tyres' grip is all lateral; at 55 m/s about 3 %
-more than at ``a_t >= 0``, which the first version used); the diagram at each
-speed spans ``0 <= a_y <= a_y,max(v)`` (the car is symmetric: ``a_x`` limits at
-``-a_y`` are those at ``a_y``).
-
-`envelope(name)` computes a car's envelope once and caches it (looked up in
-memory, then in the tables shipped in ``a4wd_jax/data``, then in ``$A4WD_CACHE``);
-`hold` drives the model at a trim point to check that it holds. The QSS lap built
-on it is `a4wd_jax.qss`'s.
+Details (the trim's residuals, the lateral limit, the cache, the checks):
+docs/references.md, "Envelopes and QSS lap".
 """
 
 from __future__ import annotations

@@ -1,62 +1,18 @@
 """17-ray in-plane lidar against the road edges (SPEC §4.3; TORCS's track sensors).
 
 Each ray starts at the car's CG and returns the distance to the first road edge
-(track_pos = +-1) that it crosses: from on the road, where it leaves the road; from
-off the road, where it enters it. Rays point from -90 deg to +90 deg relative to the
-car's yaw, every 11.25 deg (index 0 is -90 deg, to the right; index 8 straight ahead),
-and are capped at 300 m. The edges are the polylines through the edge points of the
-track's samples (centre line offset along the normal by ``width_left`` and
-``-width_right``), so the result is exact on those polylines.
+(track_pos = +-1) that it crosses, capped at 300 m; rays from -90 deg (index 0, to the
+right) to +90 deg every 11.25 deg. Main names: `scan` (batched under `jax.vmap` as
+`scan_batch`), `scan_checked`, `tables`, :data:`WINDOW`. The method, in four steps:
 
-How it is made fast (the scan runs once per agent step for thousands of cars):
+1. the two edge polylines are cut into chunks of ``chunk`` segments, each with a box;
+2. a ray meets only the segments within ``window`` samples of arc of the car's (448);
+3. the box method: a slab test of every box, then the first ``candidates`` exactly;
+4. the fast pass of `scan_batch`: the ``near`` chunks only, certified by a bound on
+   the rest of the window; the rays it cannot certify are redone by 3., then by a
+   brute force over the window.
 
-1. The two edge polylines are cut into chunks of ``chunk`` consecutive segments. Each
-   chunk gets a tight box in its own frame (along its chord and across it). This
-   depends only on the track, so under `jax.vmap` it is computed once per call.
-2. A ray only meets edge segments within ``window`` samples of arc of the car's
-   sample (the one that holds ``s_hint``): the ``ceil(window / chunk)`` chunks to
-   either side of the car's chunk are gathered, and inside them every segment beyond
-   the window is masked off, so the set is exactly the segments ``j`` with
-   ``|j - i| <= window`` (periodic) wherever the car sits in its chunk. The default,
-   448 (14 chunks of 32; metres at the loaders' 1 m spacing), is sized by the ray: a
-   ray that starts on the road leaves it through the road strip itself, at most 300
-   m along the ray, and meanwhile covers at most 300 m / (1 - curvature * d) of arc,
-   more than 300 m only on the inside of a bend; 448 leaves 148 m (49 %) for that,
-   and holds every segment that the earlier whole-chunk window did (416 to 447 to
-   either side, depending on where the car sat in its chunk).
-   Being local is what lets a figure-eight work (TORCS's wheel-2, see
-   `track.crossings`): at the crossing, a bridge that the planar model flattens, the
-   other pass's edges lie a whole lobe of arc away and never block the ray. This
-   holds for every pose from which a ray can reach the crossing (300 m) when both
-   lobes are longer than about ``window`` + 300 m + the crossing's own extent (wheel-2:
-   2565 m and 3640 m; a shorter lobe would put the other pass inside the window). A
-   ray that starts off the road and would enter a part of the track more than
-   ``window`` of arc away is not seen (it reads where it enters the nearby road, or
-   300 m); such a car is at most 1.3 m off the road before the off-track rule
-   (|track_pos| > 1.2) ends its episode. A larger ``window``, up to half the track,
-   removes the assumption at a proportional cost (and gives up the figure-eight).
-3. Every ray is tested against the boxes (a slab test), and the ``candidates`` boxes
-   that it enters first (4: with 3, about 1 ray in 6,000 of cars on brondehach's road
-   was left uncertified, some reading 300 m where the edge was 70 m away; with 4, none
-   in the tests' grids) are tested exactly, segment by segment. A crossing in any other
-   chunk lies beyond where the ray entered that chunk's box, so the answer is exact
-   whenever the nearest exact crossing comes before the next box entry;
-   `scan_checked` reports that condition per ray.
-4. `scan`, under `jax.vmap` (`scan_batch`), first runs a cheaper pass: only the ``near``
-   chunks to either side of the car's (2: the 160 m of each edge from 64 to 95 m behind
-   the car to 64 to 95 m ahead, against the window's 897 m), and only the one box each
-   ray enters first is tested exactly. Its answer is certified when the crossing comes
-   no later than the ray's next box entry among those chunks and no farther than a lower
-   bound on the car's distance to the boxes of the rest of the window (a crossing there
-   is at least that far): a per-track table holds, for every 8 samples, a reference
-   point's distance to those boxes, and the car's distance from the reference point is
-   subtracted (`_far_bound`). On brondehach's random starts 94 % of the rays are
-   certified so; the others are gathered into a static batch (`_first_true`)
-   and redone by the box method of 3., and the rare ray that is still uncertified there
-   by a brute force over every segment of the window (a while loop takes more batches
-   when there are more rays than a batch holds). So every ray reads the first crossing
-   with the segments within ``window``, whichever pass answers it, at about a third of
-   the box method's cost for a batch.
+Details: docs/tracks_and_lidar.md, "The lidar's method".
 """
 
 from __future__ import annotations

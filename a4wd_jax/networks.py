@@ -1,36 +1,17 @@
 """The paper's actor-critic network (flax), with Stable-Baselines3's initialisation.
 
-One MLP (Bári & Palkovics 2025, "Network"): a shared trunk of ReLU layers (300, 600,
-600) feeds a linear policy head and, through one more 600-unit ReLU layer of its own,
-a linear value head. Weights are orthogonal with SB3's gains
-(``ActorCritic.init_weights``): sqrt(2) for hidden layers, 0.01 for the policy head, 1
-for the value head; biases 0.
+:class:`ActorCritic` is one MLP (Bári & Palkovics 2025, "Network"): a shared trunk of
+ReLU layers (300, 600, 600) feeds a linear policy head and, through one more 600-unit
+ReLU layer of its own, a linear value head; orthogonal weights with SB3's gains. The
+policy head's output depends on the action distribution
+(:mod:`a4wd_jax.distributions`), but its shape does not: ``head [..., 2A]``, the
+means and a log-std (a parameter, or with ``std_head="network"`` a second output of
+the trunk), brax's raw scales, the Beta's raw alpha and beta, or, with ``use_sde``
+(generalised state-dependent exploration, Raffin et al. 2022), the spread of the noise
+``z @ E`` (:func:`sde_matrices`, :func:`sde_noise`, :func:`sde_sigma`).
 
-The policy head's output depends on the action distribution
-(:mod:`a4wd_jax.distributions`), but its shape does not: ``head [..., 2A]``.
-
-* Gaussian kinds with ``std_head="parameter"`` (SB3): the head's ``A`` means, then a
-  state-independent log standard deviation (a parameter ``log_std`` initialised to
-  ``log_std_init``, SB3's ``log_std_init`` = 0) broadcast over the batch.
-* Gaussian kinds with ``std_head="network"``: the log standard deviation is a second
-  linear output of the trunk (kernel gain 0.01, bias ``log_std_init``: at
-  initialisation every state has the parameter's spread), clipped to
-  [:data:`LOG_STD_MIN`, :data:`LOG_STD_MAX`] (SB3's SAC bounds).
-* ``brax_tanh_normal``: ``2 A`` state-dependent outputs, the means and the raw
-  scales; brax's ``NormalTanhDistribution`` turns a raw scale into
-  ``softplus(raw) + 0.001``. The raw scale's bias starts where that is
-  ``exp(log_std_init)``.
-* ``beta``: ``2 A`` state-dependent outputs, the raw alpha and beta (0.01 gain: at
-  initialisation alpha = beta ~ 1 + softplus(0) = 1.69, a symmetric bell on [-1, 1]).
-* generalised state-dependent exploration (``use_sde``, Raffin et al. 2022, SB3's
-  ``StateDependentNoiseDistribution``): the exploration noise is ``z @ E`` with ``z``
-  the trunk's last features and ``E ~ N(0, sigma^2)`` a ``[L, A]`` matrix per env
-  (:func:`sde_matrices`), so the action's spread in a state is
-  ``sqrt(sum_j z_j^2 sigma_jA^2 + 1e-6)``: the head carries that as its log-std half.
-  ``sigma = exp(sde_log_std)``, a parameter ``[L, A]`` (``full_std``) or ``[L, 1]``
-  shared by the action's components, initialised to ``log_std_init``. Without
-  ``learn_features`` the features reach the spread (and the noise) through a stop
-  gradient, as SB3's ``latent_sde.detach()``.
+Details (gains, each head's initialisation, gSDE): docs/training.md, "Network" and
+"Exploration levers".
 """
 
 from __future__ import annotations

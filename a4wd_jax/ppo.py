@@ -2,28 +2,16 @@
 
 The study trained with SB3's PPO; this module reproduces its algorithm (SB3
 ``PPO.train``, ``RolloutBuffer.compute_returns_and_advantage``, ``OnPolicyAlgorithm``):
+SB3's action path (:mod:`a4wd_jax.distributions`), optional observation normalisation
+(:mod:`a4wd_jax.normalization`), time-limit bootstrapping, GAE(lambda), the clipped
+policy and value losses, the entropy bonus, gradient-norm clipping, Adam and SB3's
+linear learning rate. Main names: `compute_gae`, `loss_fn`, `update`, `rollout`,
+`TrainState`, `stagger`, and `make_iteration`, which builds one iteration (rollout of
+all envs, GAE, every epoch and minibatch) as a function of the training state, for
+the trainer to scan over several iterations inside one ``jit``. Shapes: ``[T, B]``
+for time x envs in the rollout, ``[N]`` for flattened samples.
 
-* the action path of SB3's ``collect_rollouts``: the policy's sample is stored for the
-  log-probability and the env receives ``clip(sample, -1, 1)`` (``policy_dist =
-  "clipped_gaussian"``, every preset's default); bounded distributions and the
-  unclipped ablation are options (:mod:`a4wd_jax.distributions`);
-* optional observation normalisation as SB3's ``VecNormalize``
-  (:mod:`a4wd_jax.normalization`): the buffer holds the normalised observations;
-* a time-limit truncation is bootstrapped by adding ``gamma V(final_obs)`` to that
-  step's reward (SB3 ``_update_info_buffer`` / ``collect_rollouts``), and every episode
-  end (termination or truncation) cuts the GAE recursion;
-* GAE(lambda); advantages normalised per minibatch; the policy loss clipped at
-  ``1 +- clip_eps``; SB3's value clipping (the prediction clipped around the old value,
-  ``loss = MSE(returns, clipped)``) when ``clip_value`` is set; entropy bonus; the
-  gradient's global norm clipped; Adam with ``eps``;
-* the learning rate linear in the training progress
-  (``lr_end + (lr_start - lr_end) * progress_remaining``), constant within an
-  iteration, and taken after the iteration's rollout as SB3 does.
-
-Shapes: ``[T, B]`` for time x envs in the rollout, ``[N]`` for flattened samples.
-Everything here is pure and jittable; :func:`make_iteration` builds one iteration
-(rollout of all envs, GAE, every epoch and minibatch) as a function of the training
-state, which the trainer scans over several iterations inside one ``jit``.
+Details: docs/training.md, "Algorithm" and "Action path".
 """
 
 from __future__ import annotations

@@ -1,52 +1,18 @@
 """Minimum-curvature race line inside a track's edges less a margin (numpy, scipy).
 
-The line is described by one lateral offset ``alpha_i`` [m, + left] along the
-centre line's normal at every track sample ``i``:
-``p_i = c_i + alpha_i n_i``, ``n_i = (-sin heading_i, cos heading_i)``, kept inside the
-road less a margin on each side:
+The line is one lateral offset ``alpha_i`` [m, + left] along the centre line's normal
+at every track sample ``i``, kept inside the road less a margin on each side;
+`min_curvature` minimises its ``integral of kappa^2 ds`` (the minimum-curvature problem
+of Heilmeier et al. 2019, Vehicle System Dynamics 58(10)) by sequential QP: the
+curvature is linearised around the current line, each box-constrained QP is solved by
+a primal-dual interior-point method on banded Cholesky solves (`box_qp`), and the step
+is line-searched, until no sample moves by more than 1 mm. The result, a `RaceLine`,
+resamples itself (`RaceLine.resample`), becomes a `Track` whose centre line is the
+race line (`RaceLine.as_track`) and says where it crosses the normal at a centre-line
+arc length (`RaceLine.s_at_centre`). A margin that leaves no room: `RaceLineError`.
 
-    -width_right_i + margin_right <= alpha_i <= width_left_i - margin_left.
-
-Objective (the minimum-curvature problem of Heilmeier et al. 2019, "Minimum curvature
-trajectory planning and control for an autonomous race car", Vehicle System Dynamics
-58(10)): the squared curvature of the closed line, summed over the samples,
-
-    J(alpha) = sum_i kappa_i(alpha)^2 w_i(alpha),
-    kappa_i = (p'_i x p''_i) / |p'_i|^3,  p'_i = (p_{i+1} - p_{i-1}) / 2,
-    p''_i = p_{i+1} - 2 p_i + p_{i-1},  w_i = |p'_i|,
-
-``kappa_i`` the line's curvature at normal ``i`` from central differences in the
-sample index (second-order accurate for smoothly spaced points; the index spacing
-cancels) and ``w_i`` the line's length per sample, so that ``J`` is the line's
-``integral of kappa^2 ds``. (``per_metre=False`` drops ``w_i``: the paper's plain sum
-over its spline points, which undercounts the outside of tight turns.) The paper
-writes the line as a closed cubic spline and linearises the curvature around the
-reference line, which makes the problem one quadratic programme (QP) in ``alpha``;
-one linearisation is approximate on a curved track, so here it is iterated
-(sequential QP, i.e. Gauss-Newton with bounds): at the current line ``alpha_k`` each
-residual ``r_i = kappa_i sqrt(w_i)`` is linearised in ``alpha_{i-1}, alpha_i,
-alpha_{i+1}`` (its Jacobian ``J_k`` is cyclic tridiagonal), the box-constrained QP
-
-    min_d 1/2 d' (J_k' J_k) d + (J_k' r_k)' d,  lb - alpha_k <= d <= ub - alpha_k
-
-is solved exactly, and the step is taken with a backtracking line search on the true
-(nonlinear) ``J``, until no sample moves by more than ``tol`` (1 mm). The QP's
-Hessian is a cyclic band (pentadiagonal), so each QP is solved by a small primal-dual
-interior-point method (Mehrotra's predictor-corrector, `box_qp`) whose Newton systems
-are banded Cholesky solves after reordering the loop (`_SymSolver`); brondehach's
-line (3919 variables, 12 QPs) takes about 0.5 s.
-
-The result, a `RaceLine`, holds the line at the track's normals (positions, its own
-arc length ``s``, heading, curvature from a periodic cubic spline through the
-points, and ``alpha``), resamples at a uniform spacing of its own arc length
-(`RaceLine.resample`), becomes a `Track` whose centre line is the race line
-(`RaceLine.as_track`), and says where it crosses the normal at a centre-line arc
-length (`RaceLine.s_at_centre`: the standing-start lap of the env ends where the line
-crosses the centre line's s = 3900 m).
-
-Works for any closed `Track` the loaders read, a figure-eight such as TORCS's
-wheel-2 included: the curvature and the bounds are local along the loop, so the
-crossing (a bridge that the planar model flattens) plays no part.
+Details (objective, solver, figures on brondehach): docs/tracks_and_lidar.md,
+"Race line".
 """
 
 from __future__ import annotations
