@@ -1,30 +1,17 @@
 """Training configuration: one frozen dataclass and its presets.
 
-* ``paper``: the study's settings (SPEC §1, the paper's "Training parameters" table,
-  SB3 defaults where it is silent), exactly: 24 envs x 2048 steps per rollout (49,152
-  samples), 10 epochs of minibatch 512, gamma 0.995, GAE 0.95, clip 0.2, value clip
-  0.2, entropy 0.01, value coefficient 0.5, max grad norm 0.5, Adam eps 1e-5, learning
-  rate 2.5e-4 -> 0.5e-4 over a horizon of 1.5e9 steps, the 300-600-600 (+600) network.
-  With ``--envs N`` the rollout size is kept: 49,152 / N steps per env.
-* ``cpu``: what trains well on 2 CPU cores: 2048 envs x 16 steps (32,768 samples), a
-  128-128 (+128) network, 4 epochs of minibatch 4096. No value clipping and rewards
-  scaled by 0.1 for the learner: with the paper's returns in metres (V ~ 500) and SB3's
-  value clipping, V moves at most 0.2 per rollout and the critic needs thousands of
-  rollouts to reach the returns' scale (SPEC §1); unclipped, a critic on returns of
-  order 50 converges within tens of iterations. The entropy coefficient is 0.001, a
-  tenth of the paper's weight: advantages are normalised per minibatch (SB3), so the
-  reward scale does not reach the policy gradient and does not scale the entropy
-  bonus's balance either; at 0.01 the policy's spread kept growing. Logged
-  rewards and returns stay in the env's units.
-* ``tiny``: a few envs and a small network, for tests.
+:class:`TrainConfig` holds every setting of a run (saved as ``config.json``, checked by
+``TrainConfig.validate``, any field settable by ``--set FIELD=VALUE``); :data:`PRESETS`
+and :func:`preset` give its three presets: ``paper``, the study's settings exactly
+(SPEC §1, the paper's "Training parameters" table, SB3 defaults where it is silent;
+``--envs N`` keeps its 49,152 samples per rollout); ``cpu``, what trains well on 2 CPU
+cores (no value clipping, rewards scaled by 0.1 for the learner, and an entropy
+coefficient of 0.001, a tenth of the paper's weight); ``tiny``, for tests. Every
+preset sends the env SB3's action, ``clip(sample, -1, 1)``, with the unclipped sample
+kept for the log-probability (``policy_dist="clipped_gaussian"``, SPEC §1, §5).
 
-Every preset sends the env SB3's action, ``clip(sample, -1, 1)``, with the unclipped
-Gaussian sample kept for the log-probability (``policy_dist="clipped_gaussian"``,
-SPEC §1, §5). Options, measured against it in ``experiments/RESULTS.md``:
-``policy_dist="tanh_gaussian"`` or ``"beta"`` (bounded exploration),
-``normalize_obs=True`` (SB3 ``VecNormalize`` on observations), and
-``policy_dist="unclipped_gaussian"`` (the env receives the raw sample: the ablation of
-this project's first trainer, never a default).
+Details (the presets' figures, why ``cpu`` differs, the options measured against the
+default): docs/training.md, "Presets" and "Action path".
 """
 
 from __future__ import annotations
@@ -134,9 +121,10 @@ class TrainConfig:
     def env_options(self) -> dict:
         """The keyword arguments of ``env.make_env`` this config sets: the one
         place that maps a training config to its env (the trainer's and SB3's).
-        With ``car_file``, ``car`` is a `cars.Car` built from that file's figures."""
+        ``car`` is the `cars.Car` this config trains (:meth:`car_value`: the kind's
+        figures, or ``car_file``'s), built here and passed down as a value."""
         return {
-            "car": self.car_value() if self.car_file else self.car,
+            "car": self.car_value(),
             "track": self.track,
             "skid_factor": self.skid_factor,
             "start": self.start,

@@ -63,17 +63,20 @@ def load_config(run_dir: Path) -> TrainConfig:
 
 
 def _from_state_checkpoint(evaluator: PolicyEvaluator, path: Path):
-    """(params, obs_stats, meta) from a whole-state checkpoint (either format)."""
+    """(params, obs_stats, meta) from a whole-state checkpoint.
+
+    Raises:
+      ValueError: the first trainer's checkpoint (its leaves kept by position, which
+        no template of today's training state places): convert it first.
+    """
     if path.name == rundir.CHECKPOINT:
         return ckpt.policy_from_state(path, *evaluator.templates())
-    # The first trainer's checkpoint keeps its leaves by position: only the whole
-    # training state's template places them, so this path alone builds a trainer
-    # (imported here, so that evaluating a policy needs no training code).
-    from a4wd_jax import train
-
-    trainer = train.Trainer(evaluator.config, devices=jax.devices()[:1])
-    ts, meta = rundir.load_checkpoint(path.parent, trainer.state_template())
-    return ts.params, ts.obs_stats, meta
+    raise ValueError(
+        f"{path}: the first trainer's checkpoint (leaves by position) cannot be read "
+        f"by this code; convert it with `python experiments/convert_checkpoints.py "
+        f"{path.parent}` (writes {rundir.LATEST_POLICY}, keeps the parameters bit for "
+        f"bit), then evaluate with --checkpoint latest"
+    )
 
 
 def resolve_checkpoint(run_dir: Path, checkpoint: str) -> tuple[Path, str]:

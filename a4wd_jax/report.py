@@ -52,6 +52,7 @@ from a4wd_jax import analysis as an  # noqa: E402
 from a4wd_jax import cars, plots, qss, raceline, rundir, xla_cache  # noqa: E402
 from a4wd_jax import track as trk  # noqa: E402
 from a4wd_jax.files import json_safe  # noqa: E402
+from a4wd_jax.lap_results import lap_file  # noqa: E402
 
 WHEEL_COLORS = {
     "FL": "tab:blue",
@@ -93,9 +94,9 @@ def _latest_lap(run_dir: Path) -> Path:
     latest evaluation lap.
     """
     for own in (run_dir / rundir.EVALUATION, run_dir / rundir.EVALUATION / "best"):
-        if (own / "lap_0.npz").exists():
-            return own / "lap_0.npz"
-    laps = sorted((run_dir / rundir.EVALS).glob("step_*.npz"))
+        if (own / lap_file(0)).exists():
+            return own / lap_file(0)
+    laps = sorted((run_dir / rundir.EVALS).glob(rundir.EVAL_LAPS))
     if not laps:
         raise FileNotFoundError(
             f"{run_dir}: no evaluation/lap_0.npz, evaluation/best/lap_0.npz or "

@@ -48,6 +48,24 @@ RUN = "run.json"
 METRICS = "metrics.csv"
 EVALS = "evals"
 SUMMARY = "evals/summary.jsonl"
+EVAL_LAPS = "step_*.npz"  # in EVALS: the telemetry of each evaluation's first lap
+
+
+def eval_lap(env_steps: int) -> str:
+    """The file (relative to the run directory) of the evaluation lap at a step."""
+    return f"{EVALS}/step_{env_steps:012d}.npz"
+
+
+def eval_lap_step(path: Path) -> int | None:
+    """The env step an evaluation lap's file name holds (None: not such a file)."""
+    digits = Path(path).stem.removeprefix("step_")
+    return (
+        int(digits)
+        if Path(path).stem.startswith("step_") and digits.isdigit()
+        else None
+    )
+
+
 TB = "tb"
 LOCK = "run.lock"  # held (flock) by the process that trains in the folder
 CHECKPOINT = "checkpoint.msgpack"  # the whole training state (a4wd_jax.checkpoint)
@@ -394,9 +412,9 @@ class RunDir:
                 except (ValueError, KeyError):  # a line a crash cut short
                     continue
             write_atomic(summary, "".join(f"{line}\n" for line in kept).encode())
-        for lap in (self / EVALS).glob("step_*.npz"):
-            digits = lap.stem[len("step_") :]
-            if digits.isdigit() and int(digits) > env_steps:
+        for lap in (self / EVALS).glob(EVAL_LAPS):
+            step = eval_lap_step(lap)
+            if step is not None and step > env_steps:
                 lap.unlink()
 
     def _trim_metrics(self, iteration: int) -> None:

@@ -356,7 +356,7 @@ def evaluation_step(trainer: Trainer, ts, run_dir: Path, best: dict) -> dict:
         )
     if jax.process_index() == 0:
         analysis.save_telemetry(
-            run_dir / rundir.EVALS / f"step_{steps:012d}.npz",
+            run_dir / rundir.eval_lap(steps),
             lap["telemetry"],
             trainer.config.car,
         )

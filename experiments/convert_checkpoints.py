@@ -39,23 +39,26 @@ import numpy as np
 
 from a4wd_jax import checkpoint as ckpt
 from a4wd_jax import normalization as obs_norm
+from a4wd_jax import rundir
 from a4wd_jax.config import TrainConfig
 from a4wd_jax.files import write_atomic
 from a4wd_jax.rundir import LATEST_POLICY
 from a4wd_jax.train import Trainer
 
+LEGACY_NPZ, LEGACY_JSON = rundir.LEGACY  # the first trainer's checkpoint
+
 
 def convert(run_dir: Path) -> Path:
-    cfg_path = run_dir / "config.json"
+    cfg_path = run_dir / rundir.CONFIG
     data = json.loads(cfg_path.read_text())
     data.setdefault("policy_dist", "unclipped_gaussian")
     data.setdefault("normalize_obs", False)
     config = TrainConfig.from_json(json.dumps(data))
-    meta = json.loads((run_dir / "checkpoint.json").read_text())
+    meta = json.loads((run_dir / LEGACY_JSON).read_text())
     trainer = Trainer(config)
     params_t, _ = trainer.templates()
     leaves, treedef = jax.tree_util.tree_flatten(params_t)
-    with np.load(run_dir / "checkpoint.npz") as z:
+    with np.load(run_dir / LEGACY_NPZ) as z:
         stored = [z[f"leaf_{i:05d}"] for i in range(len(leaves))]
     for value, ref in zip(stored, leaves, strict=True):
         if value.shape != ref.shape or value.dtype != ref.dtype:
@@ -74,8 +77,8 @@ def convert(run_dir: Path) -> Path:
         record,
     )
     cfg_path.write_text(config.to_json())
-    (run_dir / "checkpoint.npz").unlink()
-    (run_dir / "checkpoint.json").unlink()
+    (run_dir / LEGACY_NPZ).unlink()
+    (run_dir / LEGACY_JSON).unlink()
     return path
 
 
@@ -83,7 +86,7 @@ def upgrade(run_dir: Path) -> Path:
     """Rewrite ``run_dir/policy.msgpack`` in the current policy format."""
     from flax import serialization
 
-    config = TrainConfig.from_json((run_dir / "config.json").read_text())
+    config = TrainConfig.from_json((run_dir / rundir.CONFIG).read_text())
     path = run_dir / LATEST_POLICY
     record = serialization.msgpack_restore(path.read_bytes())
     if record.get("format") != ckpt.POLICY_FORMAT:
@@ -100,8 +103,8 @@ def rescale_value_mean(run_dir: Path) -> Path:
     """``value_mean`` of ``run_dir/metrics.csv`` from scaled to the env's units."""
     import csv
 
-    config = TrainConfig.from_json((run_dir / "config.json").read_text())
-    path = run_dir / "metrics.csv"
+    config = TrainConfig.from_json((run_dir / rundir.CONFIG).read_text())
+    path = run_dir / rundir.METRICS
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         fields, rows = reader.fieldnames, list(reader)

@@ -23,7 +23,7 @@ import statistics
 import time
 from pathlib import Path
 
-from a4wd_jax import evaluate, xla_cache
+from a4wd_jax import evaluate, rundir, xla_cache
 from a4wd_jax.policy_eval import PolicyEvaluator
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,7 +59,7 @@ def main() -> None:
     xla_cache.enable()
     rows = []
     for run_dir in sorted(Path(args.runs).iterdir()):
-        if not (run_dir / "best_policy.msgpack").exists():
+        if not (run_dir / rundir.BEST_POLICY).exists():
             continue
         t0 = time.time()
         r = spread(run_dir, args.laps, args.offset)

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a4wd_jax import cars, evaluate, ppo, wrappers
+from a4wd_jax import cars, evaluate, ppo, rundir, wrappers
 from a4wd_jax import distributions as dist
 from a4wd_jax import env as E  # noqa: N812
 
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--mix takes three proportions >= 0, not all 0")
     out = args.out or ROOT / "runs" / f"soak_{args.car}_s{args.seed}.json"
     policy = args.policy or (
-        ROOT / "experiments" / "results" / f"cpu_{args.car}_s0" / "policy.msgpack"
+        ROOT / "experiments" / "results" / f"cpu_{args.car}_s0" / rundir.LATEST_POLICY
     )
 
     sizes = group_sizes(args.envs, args.mix)

@@ -42,7 +42,7 @@ import sys
 import time
 from pathlib import Path
 
-from a4wd_jax import rundir  # the run directory's file names
+from a4wd_jax import lap_results, rundir  # the run and evaluation folders' file names
 
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "runs" / "study"
@@ -165,7 +165,7 @@ def export(run: Run, complete: bool = False) -> Path:
 def restore(run: Run) -> bool:
     """Rebuild a lost run directory from its export's checkpoint; True if it did."""
     src, dst = RESULTS / run.stage / run.name, RUNS / run.stage / run.name
-    if dst.exists() or not (src / "checkpoint.msgpack").exists():
+    if dst.exists() or not (src / rundir.CHECKPOINT).exists():
         return False
     tmp = dst.with_name(dst.name + ".restoring")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -485,7 +485,7 @@ def reference_laps(cars) -> dict:
     out = {}
     for car in cars:
         refs = {"QSS": QSS_STANDING[car]} if car in QSS_STANDING else {}
-        path = RESULTS / "classical" / car / "summary.json"
+        path = RESULTS / "classical" / car / lap_results.SUMMARY
         if path.exists():
             lap = json.loads(path.read_text())["laps"][0]
             if lap["finished"]:
@@ -573,8 +573,8 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     if not policy.exists():
         return None
     out, key = export_dir / rundir.EVALUATION / which, eval_key(export_dir, policy)
-    cached = out / "summary.json"
-    if cached.exists() and (out / "lap_0.npz").exists():
+    cached = out / lap_results.SUMMARY
+    if cached.exists() and (out / lap_results.lap_file(0)).exists():
         summary = json.loads(cached.read_text())
         if summary.get("eval_key") == key:
             return summary
@@ -593,7 +593,9 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
         where = where.relative_to(REPO)
     summary.update(run_dir=str(where), eval_key=key, machine=machine()["cpu"])
     summary = json_safe(summary)
-    (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    (tmp / lap_results.SUMMARY).write_text(
+        json.dumps(summary, indent=2, allow_nan=False)
+    )
     shutil.rmtree(out, ignore_errors=True)
     tmp.replace(out)
     return summary
@@ -607,7 +609,9 @@ def lap_analysis(export_dir: Path, which: str = "best") -> dict | None:
     summary = policy_lap(export_dir, which)
     if summary is None or not summary["laps"][0]["finished"]:
         return None
-    tel, _ = an.load_telemetry(export_dir / rundir.EVALUATION / which / "lap_0.npz")
+    tel, _ = an.load_telemetry(
+        export_dir / rundir.EVALUATION / which / lap_results.lap_file(0)
+    )
     track = trk.to_numpy(trk.load(summary["track"]))
     length = float(track["length"])
     turns = an.turns_for(summary["track"], track["curvature"], length)
@@ -969,12 +973,12 @@ def classical_analysis(car: str) -> dict | None:
     from a4wd_jax import track as trk
 
     folder = RESULTS / "classical" / car
-    if not (folder / "summary.json").exists():
+    if not (folder / lap_results.SUMMARY).exists():
         return None
-    summary = json.loads((folder / "summary.json").read_text())
+    summary = json.loads((folder / lap_results.SUMMARY).read_text())
     if not summary["laps"][0]["finished"]:
         return None
-    tel, _ = an.load_telemetry(folder / "lap_0.npz")
+    tel, _ = an.load_telemetry(folder / lap_results.lap_file(0))
     track = trk.to_numpy(trk.load(summary["track"]))
     length = float(track["length"])
     return an.analyse(
@@ -1135,7 +1139,7 @@ def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
     for car, rs in ev.by_car.items():
         laps = []
         for r in rs:
-            path = r["dir"] / rundir.EVALUATION / "best" / "lap_0.npz"
+            path = r["dir"] / rundir.EVALUATION / "best" / lap_results.lap_file(0)
             if _finished(r.get("best_now")) and path.exists():
                 laps.append((r["best_now"]["lap_time"], r["seed"], path))
         if laps:

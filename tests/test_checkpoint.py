@@ -205,3 +205,11 @@ def test_a_crash_before_the_best_copy_does_not_lose_the_best(tmp_path):
     best_at(1800, 91.0)  # a new best after it, then a second crash
     assert rundir.best_for_resume(tmp_path, 1500) == 93.0
     assert ckpt.policy_meta(tmp_path / rundir.BEST_POLICY)["env_steps"] == 1400
+
+
+def test_evaluation_lap_names_round_trip_and_foreign_files_are_not_laps():
+    assert rundir.eval_lap(1_234_567) == "evals/step_000001234567.npz"
+    assert rundir.eval_lap_step(Path(rundir.eval_lap(1_234_567))) == 1_234_567
+    assert Path(rundir.eval_lap(0)).match(rundir.EVAL_LAPS)
+    for name in ("step_.npz", "step_12a.npz", "lap_0.npz", "summary.jsonl"):
+        assert rundir.eval_lap_step(Path(name)) is None

@@ -78,6 +78,18 @@ def test_evaluate_without_checkpoint_fails_cleanly(tmp_path, capsys):
     assert "config.json" in capsys.readouterr().err
 
 
+def test_a_first_trainer_checkpoint_is_refused_with_the_conversion_command(
+    tiny_run, tmp_path
+):
+    run = tmp_path / "old_run"
+    run.mkdir()
+    (run / "config.json").write_text((tiny_run / "config.json").read_text())
+    (run / "checkpoint.npz").write_bytes(b"leaves by position")
+    with pytest.raises(ValueError, match="convert_checkpoints.py"):
+        evaluate.restore(run, "latest")
+    assert (run / "checkpoint.npz").read_bytes() == b"leaves by position"  # kept
+
+
 def test_report_writes_every_figure_and_field(tiny_run, evaluated, tmp_path):
     run_copy = tmp_path / "run"
     run_copy.mkdir()
