@@ -12,7 +12,7 @@ configuration is refused with the first mismatching key (`CheckpointError`); the
 first trainer's runs are read by :func:`load_legacy_checkpoint`. Which file of a run
 directory holds what is `a4wd_jax.rundir`'s.
 
-Details: docs/training.md, "Checkpoint" and "policy export".
+Details: docs/run_directory.md, "Checkpoint" and "policy export".
 """
 
 from __future__ import annotations
