@@ -30,8 +30,8 @@ rounding); with ``start="random"`` each lap starts elsewhere.
   deterministic evaluation lap; a run without a finished evaluation lap falls back to
   ``latest`` and says so;
 * ``latest``: ``policy.msgpack`` of the latest checkpoint (else the policy inside
-  the whole training state, ``checkpoint.msgpack``, or an old run's
-  ``checkpoint.npz``);
+  the whole training state, ``checkpoint.msgpack``; an old run's ``checkpoint.npz``
+  is refused with the command that converts it);
 * a path: a policy export (``.msgpack``) or a folder holding one of the above.
 
 The best of some 200 evaluations is an optimistic estimate of a policy's lap: report

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
+from a4wd_jax import cars
 from a4wd_jax import track as trk
 from a4wd_jax.env import OBSERVATION_SIZE, make_env
 from a4wd_jax.wrappers import wrap
@@ -72,12 +73,12 @@ class RacingGymEnv(gymnasium.Env):
 
     def __init__(
         self,
-        car: str = "active",
+        car: str | cars.Car = "active",
         track: str | Path | trk.Track = "brondehach",
         **overrides: Any,
     ):
         self.env = make_env(car, track, **overrides)
-        self.car = car
+        self.car = self.env.config.car  # the kind's name, also when given a Car
         self.action_names = self.env.action_names
         self.observation_space, self.action_space = _spaces(self.env)
         self._reset = jax.jit(self.env.reset)
@@ -116,14 +117,14 @@ class RacingVectorEnv(VectorEnv):
     def __init__(
         self,
         num_envs: int,
-        car: str = "active",
+        car: str | cars.Car = "active",
         track: str | Path | trk.Track = "brondehach",
         **overrides: Any,
     ):
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.env = make_env(car, track, **overrides)
-        self.car = car
+        self.car = self.env.config.car  # the kind's name, also when given a Car
         self.action_names = self.env.action_names
         self.batched = wrap(self.env, num_envs)
         self.num_envs = num_envs

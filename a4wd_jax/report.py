@@ -111,7 +111,7 @@ def _latest_lap(run_dir: Path) -> Path:
         ]
         if finished:
             best = min(finished, key=lambda rec: rec["lap_time"])
-            path = run_dir / rundir.EVALS / f"step_{int(best['env_steps']):012d}.npz"
+            path = run_dir / rundir.eval_lap(int(best["env_steps"]))
             if path.exists():
                 return path
     return laps[-1]

@@ -533,8 +533,17 @@ EVAL_CODE = (
 EVAL_XLA_FLAGS = "--xla_cpu_max_isa=AVX2"
 
 
+_ISA_PINNED = False  # set by pin_eval_isa, before this process's backend started
+
+
 def pin_eval_isa() -> None:
-    """Add :data:`EVAL_XLA_FLAGS` to ``XLA_FLAGS``; before JAX starts its backend."""
+    """Set :data:`EVAL_XLA_FLAGS` in ``XLA_FLAGS`` (replacing any other
+    ``--xla_cpu_max_isa``) before JAX starts its backend.
+
+    Raises:
+      RuntimeError: the backend is already running, so the flag would be ignored.
+    """
+    global _ISA_PINNED
     from jax._src import xla_bridge
 
     if xla_bridge.backends_are_initialized():
@@ -542,9 +551,12 @@ def pin_eval_isa() -> None:
             "pin_eval_isa: JAX's backend is already initialised; XLA_FLAGS would be "
             "ignored (call it before the first computation)"
         )
-    flags = os.environ.get("XLA_FLAGS", "")
-    if EVAL_XLA_FLAGS not in flags.split():
-        os.environ["XLA_FLAGS"] = f"{flags} {EVAL_XLA_FLAGS}".strip()
+    name = EVAL_XLA_FLAGS.split("=", 1)[0]
+    kept = [
+        f for f in os.environ.get("XLA_FLAGS", "").split() if f.split("=")[0] != name
+    ]
+    os.environ["XLA_FLAGS"] = " ".join([*kept, EVAL_XLA_FLAGS])
+    _ISA_PINNED = True
 
 
 def eval_key(export_dir: Path, policy: Path) -> str:
@@ -578,7 +590,7 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
         summary = json.loads(cached.read_text())
         if summary.get("eval_key") == key:
             return summary
-    if EVAL_XLA_FLAGS not in os.environ.get("XLA_FLAGS", "").split():
+    if not _ISA_PINNED or EVAL_XLA_FLAGS not in os.environ.get("XLA_FLAGS", "").split():
         raise RuntimeError(
             f"policy_lap: re-drives run under XLA_FLAGS={EVAL_XLA_FLAGS!r} "
             "(call pin_eval_isa() first; `study.py summarize` does)"
@@ -1170,6 +1182,7 @@ def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
 
     picks = median_seed_laps(ev)
     if not picks:
+        drop_stale_figures(out, {})
         return []
     labels = [f"PPO {car} s{seed}" for car, (seed, _) in picks.items()]
     specs = [os.path.relpath(p, REPO) for _, p in picks.values()]

@@ -280,9 +280,15 @@ def test_policy_lap_is_evaluated_once_per_policy_config_and_code(
 
     monkeypatch.setattr(a4wd_jax.evaluate, "evaluate", fake_evaluate)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    monkeypatch.setattr(study, "_ISA_PINNED", True)
     with pytest.raises(RuntimeError, match="xla_cpu_max_isa=AVX2"):
-        study.policy_lap(run, "best")  # a re-drive without the pinned ISA
+        study.policy_lap(run, "best")  # the flag is not in XLA_FLAGS
+    monkeypatch.setenv("XLA_FLAGS", study.EVAL_XLA_FLAGS)
+    monkeypatch.setattr(study, "_ISA_PINNED", False)
+    with pytest.raises(RuntimeError, match="pin_eval_isa"):
+        study.policy_lap(run, "best")  # set, but not by pin_eval_isa before the backend
     assert calls == []
+    monkeypatch.setattr(study, "_ISA_PINNED", True)
     monkeypatch.setenv(
         "XLA_FLAGS", f"--xla_cpu_multi_thread_eigen=false {study.EVAL_XLA_FLAGS}"
     )
@@ -313,7 +319,8 @@ def test_pin_eval_isa_adds_the_flag_once_and_only_before_the_backend_starts(stud
         study.pin_eval_isa()
     code = (
         "import os, sys; sys.path.insert(0, 'experiments'); import study; "
-        "os.environ['XLA_FLAGS'] = '--xla_cpu_multi_thread_eigen=false'; "
+        "os.environ['XLA_FLAGS'] = "
+        "'--xla_cpu_max_isa=AVX --xla_cpu_multi_thread_eigen=false'; "
         "study.pin_eval_isa(); study.pin_eval_isa(); print(os.environ['XLA_FLAGS'])"
     )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
@@ -329,6 +336,7 @@ def test_pin_eval_isa_adds_the_flag_once_and_only_before_the_backend_starts(stud
         .stdout.strip()
         .splitlines()[-1]
     )
+    # another ISA replaced, the other flags kept, the pin added once
     assert out == "--xla_cpu_multi_thread_eigen=false --xla_cpu_max_isa=AVX2"
 
 
