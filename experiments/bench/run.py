@@ -443,24 +443,19 @@ def repeated_rows(reps: list[dict], at: int = 2048) -> list[list[str]]:
         series("torcs", "agent_steps_per_s_per_machine"),
     )
     if reps and reps[0].get("torcs"):
-        ours = [rep["per_core"]["agent_steps_per_s"] for rep in reps]
-        row(
-            "ours per core / TORCS per machine",
-            [
-                a / rep["torcs"]["agent_steps_per_s_per_machine"]
-                for a, rep in zip(ours, reps, strict=True)
-            ],
-            "{:.2f}",
-        )
-        ours = [rep["env_random"]["agent_steps_per_s"] for rep in reps]
-        row(
-            "ours random starts (one process) / TORCS per machine",
-            [
-                a / rep["torcs"]["agent_steps_per_s_per_machine"]
-                for a, rep in zip(ours, reps, strict=True)
-            ],
-            "{:.2f}",
-        )
+        for key, label in (
+            ("per_core", "ours per core / TORCS per machine"),
+            ("env_random", "ours random starts (one process) / TORCS per machine"),
+        ):
+            row(
+                label,
+                [
+                    rep[key]["agent_steps_per_s"]
+                    / rep["torcs"]["agent_steps_per_s_per_machine"]
+                    for rep in reps
+                ],
+                "{:.2f}",
+            )
     row(f"lidar scans/s, {at} cars", series("lidar", "scans_per_s"))
     row(
         f"lidar scans/s, {at} cars, baseline {BASELINE}",
