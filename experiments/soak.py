@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a4wd_jax import cars, evaluate, ppo, rundir, wrappers
+from a4wd_jax import cars, evaluate, host, ppo, rundir, wrappers
 from a4wd_jax import distributions as dist
 from a4wd_jax import env as E  # noqa: N812
 
@@ -68,24 +68,11 @@ COUNTERS = (
 )
 
 
-def cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo, or what platform knows."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine() -> dict:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
     return {
-        "cpu": cpu_name(),
+        "cpu": host.cpu_model(),
         "cores": os.cpu_count(),
-        "load_average": [round(x, 2) for x in load],
+        "load_average": host.load_average(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],

@@ -42,7 +42,8 @@ import sys
 import time
 from pathlib import Path
 
-from a4wd_jax import lap_results, rundir  # the run and evaluation folders' file names
+# the machine a chunk ran on; the run and evaluation folders' file names
+from a4wd_jax import host, lap_results, rundir
 
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "runs" / "study"
@@ -275,16 +276,8 @@ def machine() -> dict:
     """Where a chunk of training ran: CPU model, the cores this process may use, the
     load average (1, 5, 15 min) and the XLA flags (one XLA thread per process when
     two runs share the cores)."""
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": host.cpu_model(),
         "cores": len(os.sched_getaffinity(0)),
         "cpu_count": os.cpu_count(),
         "load": os.getloadavg(),

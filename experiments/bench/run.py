@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from a4wd_jax import host  # the machine's name and load, as every record gives them
+
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
@@ -95,26 +97,6 @@ def shared_clock_rate(results: list[dict], envs: int, steps: int) -> float:
 
 
 # -- processes -------------------------------------------------------------------------
-
-
-def load() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
-
-
-def cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo, or what platform knows."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine() -> dict:
-    return {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
 
 
 def versions() -> dict:
@@ -193,14 +175,16 @@ class Log:
         self.entries: list[dict] = []
 
     def add(self, label: str, spec: dict, before: list, t0: float, result: dict):
-        result.update(label=label, spec=spec, load_before=before, load_after=load())
+        result.update(
+            label=label, spec=spec, load_before=before, load_after=host.load_average()
+        )
         result["wall_s"] = round(time.perf_counter() - t0, 1)
         self.entries.append(result)
         print(f"  {label} {json.dumps(spec)}: {_brief(result)}", flush=True)
         return result
 
     def measure(self, label: str, root: Path, spec: dict) -> dict:
-        before, t0 = load(), time.perf_counter()
+        before, t0 = host.load_average(), time.perf_counter()
         return self.add(label, spec, before, t0, collect(spawn(root, spec)))
 
 
@@ -215,7 +199,7 @@ def _brief(result: dict) -> str:
 def per_core(log: Log, root: Path, spec: dict, cores: int) -> dict:
     """``env_per_core`` in one process per core, started on one shared clock: every
     process compiles and warms up, then all are told GO at once."""
-    before, t0 = load(), time.perf_counter()
+    before, t0 = host.load_average(), time.perf_counter()
     procs = [spawn(root, spec, pin=i) for i in range(cores)]
     for p in procs:  # wait for every warm-up
         for line in p.stdout:
@@ -235,7 +219,7 @@ def per_core(log: Log, root: Path, spec: dict, cores: int) -> dict:
 def train_end_to_end(log: Log, label: str, root: Path, preset: str, envs: int) -> dict:
     """Wall time of ``python -m a4wd_jax.train`` for `E2E_STEPS` env steps, cold."""
     spec = {"kind": "train_end_to_end", "preset": preset, "envs": envs}
-    before, t0 = load(), time.perf_counter()
+    before, t0 = host.load_average(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "a4wd_jax.train", "--preset", preset]
@@ -268,7 +252,7 @@ def _env_steps_done(run: Path) -> int | None:
 def torcs_repeat(log: Log, args) -> dict | None:
     if bench_torcs.binary() is None:
         return None
-    before, t0 = load(), time.perf_counter()
+    before, t0 = host.load_average(), time.perf_counter()
     result = bench_torcs.rates(1, args.torcs_laps, args.cores)
     for key in ("one_process", "per_machine"):
         result[f"agent_steps_per_s_{key}"] = (
@@ -759,7 +743,7 @@ PROTOCOL_VERSION = 2  # 1: the throughput issue's (random starts, 20-step best-o
 
 def run_all(args) -> dict:
     results: dict = {
-        "machine": dict(machine(), load_at_start=load()),
+        "machine": dict(host.describe(), load_at_start=host.load_average()),
         "versions": versions(),
         "commit": git("rev-parse", "--short", "HEAD"),
         "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
@@ -783,7 +767,7 @@ def run_all(args) -> dict:
     print("single measurements", flush=True)
     one = once(log, args, roots)
     one["env_standing_once"] = reps[0]["env_standing"]
-    results["machine"]["load_at_end"] = load()
+    results["machine"]["load_at_end"] = host.load_average()
     results["targets"] = targets(reps)
     results["repeated_rows"] = repeated_rows(reps, args.at)
     results["once_rows"] = once_rows(one, args.at)
