@@ -600,11 +600,20 @@ def _scan_op(window: int, chunk: int, near: int):
 
     # The angles come in as an argument: the body must hold no constants (a vmapped
     # lax.cond with a batched predicate batches them, and custom_vmap refuses that).
+    # Traced once per batch size and track shape: JAX's trace cache hands the
+    # traced scan to every later call (an env's reset and step, the trainer's
+    # initial state, iteration and evaluation) and `inline` splices its equations
+    # into the caller's, so the program, and what it computes, is the one that
+    # tracing it anew would give.
+    @functools.partial(jax.jit, inline=True)
+    def batched(track, x, y, yaw, s_hint, angles):
+        return scan_batch(track, x, y, yaw, s_hint, window, chunk, near, angles=angles)
+
     @jax.custom_jvp
     @jax.custom_batching.custom_vmap
     def op(track, x, y, yaw, s_hint, angles):
         one = [jnp.reshape(a, (1,)) for a in (x, y, yaw, s_hint)]
-        return scan_batch(track, *one, window, chunk, near, angles=angles)[0][0]
+        return batched(track, *one, angles)[0][0]
 
     @op.def_vmap
     def op_batched(axis_size, in_batched, track, x, y, yaw, s_hint, angles):
@@ -628,7 +637,7 @@ def _scan_op(window: int, chunk: int, near: int):
             a if b else jnp.broadcast_to(a, (axis_size,))
             for a, b in zip((x, y, yaw, s_hint), in_batched[1:5], strict=True)
         ]
-        return scan_batch(track, *args, window, chunk, near, **kw)[0], True
+        return batched(track, *args, angles)[0], True
 
     @op.defjvp
     def op_jvp(primals, tangents):

@@ -143,7 +143,7 @@ class Trainer(PolicyEvaluator):
         checkpoint is restored onto. Leaves with a leading env axis are split over
         the mesh, the rest replicated.
         """
-        shapes = jax.eval_shape(self._init_state, jax.random.PRNGKey(0))
+        shapes = jax.eval_shape(self._init, jax.random.PRNGKey(0))
         n = self.mesh.devices.size
         split = NamedSharding(self.mesh, P("envs"))
         whole = NamedSharding(self.mesh, P())
@@ -177,7 +177,7 @@ class Trainer(PolicyEvaluator):
         key = jax.random.PRNGKey(0)
         programs = []
         if state is None:
-            state = jax.eval_shape(self._init_state, key)
+            state = jax.eval_shape(self._init, key)  # traced once: `lower` reuses it
             programs.append(("init", self._init, (key,)))
         cap = ppo.std_cap(jnp.asarray(0, jnp.float32), self.config)
         evaluation = (state.params, state.obs_stats, cap, key)

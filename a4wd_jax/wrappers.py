@@ -208,12 +208,39 @@ class AutoResetWrapper(Wrapper):
         return nstate.replace(pipeline_state=pipeline_state, obs=obs, info=info)
 
 
+class TracedOnceWrapper(Wrapper):
+    """``step`` and ``reset`` traced once per shape: ``jax.jit(..., inline=True)``
+    functions made once per wrapper.
+
+    A program that calls them (the trainer's initial state, whose stagger steps
+    the envs, and its iteration, whose rollout does) gets JAX's cached trace of
+    the env at those shapes instead of tracing the whole env again; `inline`
+    splices the cached equations into the caller's, so the program, and what it
+    computes, is the one a fresh trace gives (a call left to XLA to inline is
+    not: it moves the last ulps of the stagger).
+    """
+
+    def __init__(self, env: Env):
+        super().__init__(env)
+        self._step = jax.jit(env.step, inline=True)
+        self._reset = jax.jit(env.reset, inline=True)
+
+    def reset(self, rng: jax.Array) -> State:
+        return self._reset(rng)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._step(state, action)
+
+
 def wrap(env: Env, num_envs: int) -> Wrapper:
-    """``AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))``.
+    """``AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))``, traced once
+    per shape (`TracedOnceWrapper`).
 
     ``reset(key)`` then gives ``num_envs`` envs; ``step(state, actions [num_envs, A])``.
     """
-    return AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))
+    return TracedOnceWrapper(
+        AutoResetWrapper(EpisodeWrapper(VmapWrapper(env, num_envs)))
+    )
 
 
 def scan_episode(env: Env, act, key: jax.Array, steps: int, record, act_key=None):

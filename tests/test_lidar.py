@@ -436,6 +436,29 @@ def test_scan_of_one_car_is_the_batched_scan():
     np.testing.assert_allclose(np.asarray(per_track), batched, atol=2e-3)
 
 
+def test_a_batch_of_scans_is_traced_once_per_shape(monkeypatch):
+    """Two programs that scan the same batch share one trace of `scan_batch` (JAX's
+    trace cache); a new batch size is traced anew."""
+    trk = tk.load("brondehach")
+    calls = []
+    original = li.scan_batch
+
+    def counting(track, x, *args, **kwargs):
+        calls.append(x.shape)
+        return original(track, x, *args, **kwargs)
+
+    monkeypatch.setattr(li, "scan_batch", counting)
+    poses = [jnp.asarray(a) for a in random_poses(trk, 1, seed=13)]
+    many = [jnp.repeat(a, 5) for a in poses]
+    scans = jax.vmap(li.scan, in_axes=(None, 0, 0, 0, 0))
+    jax.make_jaxpr(lambda *a: scans(trk, *a).sum())(*many)
+    after_first = list(calls)
+    jax.make_jaxpr(lambda *a: scans(trk, *a) * 2.0)(*many)
+    assert (5,) in after_first and calls == after_first  # the second program: cached
+    jax.make_jaxpr(lambda *a: scans(trk, *a))(*(jnp.repeat(a, 7) for a in poses))
+    assert calls[len(after_first) :] == [(7,)]
+
+
 def test_scan_under_a_vmapped_cond_with_a_batched_predicate():
     # lax.cond batches every operand (constants of the branches included) when its
     # predicate is batched; the scan's custom_vmap must still work there.

@@ -133,7 +133,7 @@ def test_reset_where_done_equals_a_whole_batch_reset():
     keys = jax.random.split(jax.random.PRNGKey(1), n)
     current = reset(jax.random.split(jax.random.PRNGKey(2), n))
     fn = jax.jit(lambda done: W.reset_where_done(reset, done, keys, current, k))
-    whole = reset(keys)
+    whole = jax.jit(reset)(keys)
     rng = np.random.default_rng(0)
     for count in (0, 1, k, k + 1, n):
         done = np.zeros(n, bool)
@@ -217,13 +217,18 @@ def test_a_random_start_step_holds_one_reset_program(monkeypatch):
     from a4wd_jax import lidar
 
     traced = []
-    original = lidar.scan_batch
+    original = lidar._scan_op
 
-    def counting(*args, **kwargs):
-        traced.append(1)
-        return original(*args, **kwargs)
+    def counting(*static):  # every scan of a program calls the op once as it is traced
+        op = original(*static)
 
-    monkeypatch.setattr(lidar, "scan_batch", counting)
+        def call(*args):
+            traced.append(1)
+            return op(*args)
+
+        return call
+
+    monkeypatch.setattr(lidar, "_scan_op", counting)
     counts = {}
     for start in ("standing", "random"):
         env = W.wrap(E.make_env(start=start), 16)
@@ -231,6 +236,33 @@ def test_a_random_start_step_holds_one_reset_program(monkeypatch):
         traced.clear()
         jax.make_jaxpr(env.step)(state, jnp.zeros((16, env.action_size)))
         counts[start] = len(traced)
-    # Each scan under vmap traces scan_batch for the same number of calls.
+    # (Counted at the op, not at `scan_batch`: JAX's trace cache hands a scan of a
+    # shape it has traced to later calls without tracing it again.)
     assert counts["standing"] > 0
     assert counts["random"] == 2 * counts["standing"], counts
+
+
+def test_wrapped_env_is_traced_once_per_shape_into_the_same_program(monkeypatch):
+    """`wrap`'s `TracedOnceWrapper`: a second program that steps the same batch gets
+    the cached trace (the env's step is not traced again), and the program is the
+    one the wrappers give without it, to the text of its StableHLO."""
+    env = E.make_env()
+    calls = []
+    step = env.step
+
+    def counting(state, action):
+        calls.append(1)
+        return step(state, action)
+
+    monkeypatch.setattr(env, "step", counting)
+    plain = W.AutoResetWrapper(W.EpisodeWrapper(W.VmapWrapper(env, 4)))
+    once = W.wrap(env, 4)
+    state = jax.eval_shape(plain.reset, jax.random.PRNGKey(0))
+    action = jnp.zeros((4, env.action_size))
+    jax.make_jaxpr(lambda s, a: once.step(s, a).reward.sum())(state, action)
+    jax.make_jaxpr(lambda s, a: once.step(s, a).obs)(state, action)
+    assert len(calls) == 1  # two programs, one trace of the env's step
+    jax.make_jaxpr(once.step)(state, jnp.zeros((4, env.action_size), jnp.bfloat16))
+    assert len(calls) == 2  # a new input type is a new trace
+    text = [jax.jit(w.step).lower(state, action).as_text() for w in (plain, once)]
+    assert text[0] == text[1]
