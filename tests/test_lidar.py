@@ -1,6 +1,7 @@
 """The 17-ray lidar: analytic cases and a brute force over all edge segments."""
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -450,7 +451,12 @@ def test_a_batch_of_scans_is_traced_once_per_shape(monkeypatch):
     monkeypatch.setattr(li, "scan_batch", counting)
     poses = [jnp.asarray(a) for a in random_poses(trk, 1, seed=13)]
     many = [jnp.repeat(a, 5) for a in poses]
-    scans = jax.vmap(li.scan, in_axes=(None, 0, 0, 0, 0))
+    # A static configuration no other test uses (``near`` one wider than the
+    # default): its op, and so its trace cache, is new here whatever ran before in
+    # this process (the suite traces the default op at these batch sizes elsewhere).
+    near = li.NEAR + 1
+    one = functools.partial(li.scan, near=near)
+    scans = jax.vmap(one, in_axes=(None, 0, 0, 0, 0))
     jax.make_jaxpr(lambda *a: scans(trk, *a).sum())(*many)
     after_first = list(calls)
     jax.make_jaxpr(lambda *a: scans(trk, *a) * 2.0)(*many)
