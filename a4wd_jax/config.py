@@ -5,8 +5,9 @@
 and :func:`preset` give its three presets: ``paper``, the study's settings exactly
 (SPEC §1, the paper's "Training parameters" table, SB3 defaults where it is silent;
 ``--envs N`` keeps its 49,152 samples per rollout); ``cpu``, what trains well on 2 CPU
-cores (no value clipping, rewards scaled by 0.1 for the learner, and an entropy
-coefficient of 0.001, a tenth of the paper's weight); ``tiny``, for tests. Every
+cores (no value clipping, rewards scaled by 0.1 for the learner, an entropy
+coefficient of 0.001, a tenth of the paper's weight, and a 256-256 trunk, chosen by
+the levers stage); ``tiny``, for tests. Every
 preset sends the env SB3's action, ``clip(sample, -1, 1)``, with the unclipped sample
 kept for the log-probability (``policy_dist="clipped_gaussian"``, SPEC §1, §5).
 
@@ -68,8 +69,10 @@ class TrainConfig:
     normalize_advantage: bool = True
     reward_scale: float = 0.1  # rewards multiplied by this for the learner only
     # Network.
-    trunk: tuple[int, ...] = (128, 128)
-    value_layers: tuple[int, ...] = (128,)
+    # 256-256 (+256), chosen by the levers stage (experiments/RESULTS.md §4, issue
+    # 22) over 128-128 (+128), the preset's network until 2026-12-23.
+    trunk: tuple[int, ...] = (256, 256)
+    value_layers: tuple[int, ...] = (256,)
     log_std_init: float = 0.0
     # Exploration (a4wd_jax.networks): where the Gaussian's spread comes from.
     std_head: str = "parameter"  # "parameter" (SB3) | "network" (state-dependent)

@@ -6,9 +6,10 @@ SB3's action path (:mod:`a4wd_jax.distributions`), optional observation normalis
 (:mod:`a4wd_jax.normalization`), time-limit bootstrapping, GAE(lambda), the clipped
 policy and value losses, the entropy bonus, gradient-norm clipping, Adam and SB3's
 linear learning rate. Main names: `compute_gae`, `loss_fn`, `update`, `rollout`,
-`TrainState`, `stagger`, and `make_iteration`, which builds one iteration (rollout of
-all envs, GAE, every epoch and minibatch) as a function of the training state, for
-the trainer to scan over several iterations inside one ``jit``. Shapes: ``[T, B]``
+`TrainState`, `Warmup` (the stagger), and `make_iteration`, which builds one
+iteration (rollout of all envs, GAE, every epoch and minibatch) as a function of
+the training state, for the trainer to scan over several iterations inside one
+``jit``. Shapes: ``[T, B]``
 for time x envs in the rollout, ``[N]`` for flattened samples.
 
 Details: docs/training.md, "Algorithm" and "Action path".
@@ -384,16 +385,54 @@ def action_stats(head: jax.Array, action: jax.Array, config) -> dict:
     }
 
 
-def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_identity):
+def rollout(
+    env,
+    apply_fn,
+    params,
+    env_state,
+    obs_stats,
+    key,
+    config,
+    shard=_identity,
+    warmup: Warmup | None = None,
+):
     """``rollout_steps`` steps of every env with sampled actions (``lax.scan``).
 
     With ``normalize_obs`` each step first merges the observations it acts on into
-    ``obs_stats`` and then normalises them (SB3 ``VecNormalize``).
+    ``obs_stats`` and then normalises them (SB3 ``VecNormalize``). With a
+    :class:`Warmup`, env i stays as it is (its step's result discarded) while its
+    ``hold`` count is positive, the count falling by one each step, and the
+    statistics stay frozen where ``learn`` is False (the stagger).
 
     Returns:
       (env_state, obs_stats, transitions [T, B], last_value [B], statistics: episode
-      sums over the rollout and the action statistics of :func:`action_stats`).
+      sums over the rollout and the action statistics of :func:`action_stats`,
+      and the warm-up's remaining hold counts where one was given).
     """
+    if warmup is None:
+        out = _rollout(
+            env, apply_fn, params, env_state, obs_stats, key, config, shard, None
+        )
+        return out[:5]
+    return _rollout(
+        env, apply_fn, params, env_state, obs_stats, key, config, shard, warmup
+    )
+
+
+def _hold(state, nxt, hold):
+    """``nxt`` where an env's ``hold`` count is 0, ``state`` where it is positive."""
+    n = hold.shape[0]
+    move = hold <= 0
+
+    def pick(a, b):
+        if not hasattr(a, "shape") or a.ndim == 0 or a.shape[0] != n:
+            return a
+        return jnp.where(move.reshape((n,) + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree_util.tree_map(pick, nxt, state)
+
+
+def _rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard, warmup):
 
     noise = SdeNoise(params, env.action_size, env_state.obs.shape[0], config)
     k_noise = None
@@ -401,17 +440,25 @@ def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_ide
         k_noise, key = jax.random.split(key)
 
     def body(carry, xs):
-        state, stats, matrices = carry
+        state, stats, matrices, hold = carry
         t, k = xs
         k_act, k_sde = jax.random.split(k) if config.use_sde else (k, None)
         matrices = noise.at(matrices, t, k_sde)
         if config.normalize_obs:
-            stats = obs_norm.update(stats, state.obs)
+            merged = obs_norm.update(stats, state.obs)
+            if warmup is not None:  # frozen in the stagger
+                merged = jax.tree_util.tree_map(
+                    lambda a, b: jnp.where(warmup.learn, a, b), merged, stats
+                )
+            stats = merged
         obs = observe(stats, state.obs, config)
         sample, action, log_prob, value, head = act(
             apply_fn, params, obs, k_act, config, matrices
         )
         nxt = shard(env.step(state, action))
+        if warmup is not None:
+            nxt = _hold(state, nxt, hold)
+            hold = jnp.maximum(hold - 1, 0)
         truncated = nxt.info["truncation"] * nxt.done
         # V(final_obs) only matters on truncated steps: skip the forward pass otherwise.
         final_value = jax.lax.cond(
@@ -423,30 +470,80 @@ def rollout(env, apply_fn, params, env_state, obs_stats, key, config, shard=_ide
         reward = bootstrap_truncation(reward, truncated, final_value, config.gamma)
         tr = Transition(obs, sample, log_prob, value, reward, nxt.done, nxt.reward)
         stats_t = _episode_stats(nxt, nxt.done) | action_stats(head, action, config)
-        return (nxt, stats, matrices), (tr, stats_t)
+        return (nxt, stats, matrices, hold), (tr, stats_t)
 
     keys = jax.random.split(key, config.rollout_steps)
     xs = (jnp.arange(config.rollout_steps), keys)
-    carry = (env_state, obs_stats, noise.start(k_noise))
-    (env_state, obs_stats, _), (transitions, stats) = jax.lax.scan(body, carry, xs)
+    hold = None if warmup is None else warmup.hold
+    carry = (env_state, obs_stats, noise.start(k_noise), hold)
+    (env_state, obs_stats, _, hold), (transitions, stats) = jax.lax.scan(
+        body, carry, xs
+    )
     last_value = apply_fn(params, observe(obs_stats, env_state.obs, config))[1]
     reduce = {"policy_std": jnp.mean, "saturated": jnp.mean}
     stats = {
         k: reduce.get(k, jnp.min if k.endswith("_min") else jnp.sum)(v, axis=0)
         for k, v in stats.items()
     }
-    return env_state, obs_stats, transitions, last_value, stats
+    return env_state, obs_stats, transitions, last_value, stats, hold
+
+
+@pytree_dataclass
+class Warmup:
+    """What an iteration is asked to do besides training: ``hold`` [B] int32, the
+    agent steps each env still stays put, and ``learn`` (bool), False for an
+    iteration that only steps the envs (no update, no statistics, no step count).
+    Training passes :func:`training` (nothing held, learning); the stagger passes
+    :func:`stagger_start`'s offsets with ``learn`` False through the same program.
+    """
+
+    hold: jax.Array
+    learn: jax.Array
+
+
+def training(num_envs: int) -> Warmup:
+    """The warm-up of a training iteration: no env held, learning on."""
+    return Warmup(hold=jnp.zeros((num_envs,), jnp.int32), learn=jnp.asarray(True))
+
+
+def stagger_start(key, num_envs: int, config) -> Warmup:
+    """The stagger's start (SPEC §5): env i held for ``o_i ~ U{0, ..., steps - 1}``
+    agent steps (``steps = config.stagger_steps``), learning off."""
+    steps = max(config.stagger_steps, 1)
+    offset = jax.random.randint(key, (num_envs,), 0, steps).astype(jnp.int32)
+    return Warmup(hold=offset, learn=jnp.asarray(False))
+
+
+def stagger_calls(config) -> int:
+    """Calls of the training program that make up the stagger: enough iterations
+    (``iterations_per_call`` of ``rollout_steps`` steps each) to cover
+    ``stagger_steps`` agent steps, rounded up to whole calls."""
+    per_call = config.rollout_steps * config.iterations_per_call
+    return -(-config.stagger_steps // per_call)
 
 
 def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
-    """One PPO iteration as a pure function ``TrainState -> (TrainState, metrics)``."""
+    """One PPO iteration as a pure function
+    ``(TrainState, Warmup) -> (TrainState, Warmup, metrics)``.
 
-    def iteration(ts: TrainState):
+    With ``warmup.learn`` False it only runs the rollout (the envs held by
+    ``warmup.hold`` stay put): parameters, optimiser, observation statistics and
+    the step counters are returned unchanged, the key advanced."""
+
+    def iteration(ts: TrainState, warmup: Warmup):
         key, k_roll, k_upd = jax.random.split(ts.key, 3)
         cap = std_cap(ts.env_steps, config)
         apply = with_std_cap(apply_fn, cap, config)
-        env_state, obs_stats, tr, last_value, stats = rollout(
-            env, apply, ts.params, ts.env_state, ts.obs_stats, k_roll, config, shard
+        env_state, obs_stats, tr, last_value, stats, hold = rollout(
+            env,
+            apply,
+            ts.params,
+            ts.env_state,
+            ts.obs_stats,
+            k_roll,
+            config,
+            shard,
+            warmup,
         )
         advantage, returns = compute_gae(
             tr.reward, tr.value, tr.done, last_value, config.gamma, config.gae_lambda
@@ -462,9 +559,19 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
         data = jax.tree_util.tree_map(
             lambda x: x.reshape((config.batch_size,) + x.shape[2:]), data
         )
-        params, opt_state, metrics = update(
-            ts.params, ts.opt_state, data, k_upd, apply, optimizer, config, shard
-        )
+
+        def learn():
+            return update(
+                ts.params, ts.opt_state, data, k_upd, apply, optimizer, config, shard
+            )
+
+        def skip():
+            shapes = jax.eval_shape(learn)[2]
+            zeros = jax.tree_util.tree_map(lambda x: jnp.zeros_like(x), shapes)
+            return ts.params, ts.opt_state, zeros
+
+        params, opt_state, metrics = jax.lax.cond(warmup.learn, learn, skip)
+        steps = jnp.where(warmup.learn, config.batch_size, 0)
         metrics = {
             **metrics,
             **stats,
@@ -479,51 +586,9 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
             env_state=env_state,
             obs_stats=obs_stats,
             key=key,
-            env_steps=ts.env_steps + config.batch_size,
-            iteration=ts.iteration + 1,
+            env_steps=ts.env_steps + steps,
+            iteration=ts.iteration + jnp.where(warmup.learn, 1, 0),
         )
-        return new, metrics
+        return new, Warmup(hold=hold, learn=warmup.learn), metrics
 
     return iteration
-
-
-def stagger(env, apply_fn, params, env_state, obs_stats, key, config, shard=_identity):
-    """Desynchronise the envs before training (SPEC §5).
-
-    Every env runs the initial policy (sampled actions, ``obs_stats`` frozen); env
-    ``i`` only starts moving after a random offset ``o_i ~ U{0, ..., steps - 1}``
-    (``steps = config.stagger_steps``) and is held before it, so after ``steps``
-    steps the envs are spread over ``steps`` different moments of their episodes
-    (auto-reset keeps them going) instead of all standing on the start line together.
-    """
-    steps = config.stagger_steps
-    if steps <= 0:
-        return env_state
-    n = env_state.obs.shape[0]
-    k_off, k_act = jax.random.split(key)
-    offset = jax.random.randint(k_off, (n,), 0, steps)
-    apply_fn = with_std_cap(apply_fn, std_cap(0, config), config)
-    matrices = None
-    if config.use_sde:  # one exploration matrix per env for the whole stagger
-        k_off, k_sde = jax.random.split(k_off)
-        offset = jax.random.randint(k_off, (n,), 0, steps)
-        matrices = networks.sde_matrices(params, env.action_size, k_sde, n)
-
-    def body(state, x):
-        t, k = x
-        obs = observe(obs_stats, state.obs, config)
-        action = act(apply_fn, params, obs, k, config, matrices)[1]
-        nxt = shard(env.step(state, action))
-        move = t >= offset
-
-        def pick(a, b):
-            if not hasattr(a, "shape") or a.ndim == 0 or a.shape[0] != n:
-                return a
-            m = move.reshape((n,) + (1,) * (a.ndim - 1))
-            return jnp.where(m, a, b)
-
-        return jax.tree_util.tree_map(pick, nxt, state), None
-
-    xs = (jnp.arange(steps), jax.random.split(k_act, steps))
-    env_state, _ = jax.lax.scan(body, env_state, xs)
-    return env_state

@@ -97,32 +97,32 @@ class Trainer(PolicyEvaluator):
             self.batched_env, self.model.apply, self.optimizer, config, self.shard
         )
 
-        def chunk(ts):
-            return jax.lax.scan(
-                lambda s, _: iteration(s), ts, None, length=config.iterations_per_call
-            )
+        def chunk(ts, warmup):
+            def body(carry, _):
+                ts, warmup, metrics = iteration(*carry)
+                return (ts, warmup), metrics
 
+            (ts, warmup), metrics = jax.lax.scan(
+                body, (ts, warmup), None, length=config.iterations_per_call
+            )
+            return ts, warmup, metrics
+
+        # One program for training and for the stagger (a `ppo.Warmup` argument).
         self._chunk = jax.jit(chunk, donate_argnums=0)
         self._init = jax.jit(self._init_state)
+        # (made by a program, like the stagger's start, so both are placed alike)
+        self._training = jax.jit(lambda: self.shard(ppo.training(config.num_envs)))()
         PolicyEvaluator.__init__(self, self.config, self.env, self.model)
 
     def _init_state(self, key):
+        """The training state before the stagger, and the stagger's start."""
         config = self.config
         k_param, k_env, k_stagger, k_train = jax.random.split(key, 4)
         obs = jnp.zeros((1, self.env.observation_size))
         params = self.model.init(k_param, obs)
         obs_stats = obs_norm.init(self.env.observation_size)
         env_state = self.shard(self.batched_env.reset(k_env))
-        env_state = ppo.stagger(
-            self.batched_env,
-            self.model.apply,
-            params,
-            env_state,
-            obs_stats,
-            k_stagger,
-            config,
-            self.shard,
-        )
+        warmup = self.shard(ppo.stagger_start(k_stagger, config.num_envs, config))
         return ppo.TrainState(
             params=params,
             opt_state=self.optimizer.init(params),
@@ -131,10 +131,21 @@ class Trainer(PolicyEvaluator):
             key=k_train,
             env_steps=jnp.asarray(0, jnp.int32),
             iteration=jnp.asarray(0, jnp.int32),
-        )
+        ), warmup
 
     def init(self, seed: int) -> ppo.TrainState:
-        return self._init(jax.random.PRNGKey(seed))
+        """The initial training state of ``seed``, its envs staggered (SPEC §5).
+
+        The stagger runs the initial policy through the training program itself
+        (`ppo.Warmup`: learning off, env i held for its own random offset o_i ~
+        U{0, ..., stagger_steps - 1}) for `ppo.stagger_calls` calls, so the envs
+        start training spread over that many moments of their episodes and no
+        other program steps the env.
+        """
+        ts, warmup = self._init(jax.random.PRNGKey(seed))
+        for _ in range(ppo.stagger_calls(self.config)):
+            ts, warmup, _ = self._chunk(ts, warmup)
+        return ts
 
     def state_template(self):
         """The training state's shapes, dtypes and shardings, without computing it.
@@ -143,7 +154,7 @@ class Trainer(PolicyEvaluator):
         checkpoint is restored onto. Leaves with a leading env axis are split over
         the mesh, the rest replicated.
         """
-        shapes = jax.eval_shape(self._init, jax.random.PRNGKey(0))
+        shapes = jax.eval_shape(self._init, jax.random.PRNGKey(0))[0]
         n = self.mesh.devices.size
         split = NamedSharding(self.mesh, P("envs"))
         whole = NamedSharding(self.mesh, P())
@@ -177,12 +188,12 @@ class Trainer(PolicyEvaluator):
         key = jax.random.PRNGKey(0)
         programs = []
         if state is None:
-            state = jax.eval_shape(self._init, key)  # traced once: `lower` reuses it
+            state = jax.eval_shape(self._init, key)[0]  # `lower` reuses the trace
             programs.append(("init", self._init, (key,)))
         cap = ppo.std_cap(jnp.asarray(0, jnp.float32), self.config)
         evaluation = (state.params, state.obs_stats, cap, key)
         programs += [
-            ("iteration", self._chunk, (state,)),
+            ("iteration", self._chunk, (state, self._training)),
             ("evaluation", self._eval_policy, evaluation),
         ]
         times: dict = {}
@@ -210,7 +221,8 @@ class Trainer(PolicyEvaluator):
 
         Returns (state, metrics: dict of [iterations_per_call] arrays).
         """
-        return self._chunk(ts)
+        ts, _, metrics = self._chunk(ts, self._training)
+        return ts, metrics
 
 
 EVALUATION_KEYS = (

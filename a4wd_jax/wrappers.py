@@ -212,12 +212,13 @@ class TracedOnceWrapper(Wrapper):
     """``step`` and ``reset`` traced once per shape: ``jax.jit(..., inline=True)``
     functions made once per wrapper.
 
-    A program that calls them (the trainer's initial state, whose stagger steps
-    the envs, and its iteration, whose rollout does) gets JAX's cached trace of
-    the env at those shapes instead of tracing the whole env again; `inline`
-    splices the cached equations into the caller's, so the program, and what it
-    computes, is the one a fresh trace gives (a call left to XLA to inline is
-    not: it moves the last ulps of the stagger).
+    A program that calls them (the trainer's initial state, whose reset scans
+    the batch, and its iteration, whose rollout steps and resets it) gets JAX's
+    cached trace of the env at those shapes instead of tracing the whole env
+    again; `inline` splices the cached equations into the caller's, so the
+    program, and what it computes, is the one a fresh trace gives (a call left
+    to XLA to inline is not: it moved the last ulps of the stagger when the
+    stagger had a program of its own).
     """
 
     def __init__(self, env: Env):

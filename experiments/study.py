@@ -1,6 +1,6 @@
 """The study's runs, resumable over many sessions: ``python experiments/study.py``.
 
-Two stages (see ``experiments/RESULTS.md``, which states the selection criterion
+Four stages (see ``experiments/RESULTS.md``, which states each selection criterion
 before any run):
 
 * ``select``: the action distribution and observation normalisation of the ``cpu``
@@ -11,6 +11,15 @@ before any run):
   fixed split, SPEC §7-8) with seeds 0, 1, 2 at the campaign budget (default 100 M),
   plus one run per car with the tyre skid factor 0.3 (SPEC §3), with the setting
   ``select`` chose (``--dist``, ``--norm``).
+* ``levers``: the learner's levers (issue 22), one at a time from the preset of the
+  time, on every car with seeds 0 and 1 at 40 M env steps (``--options``).
+* ``campaign2``: the campaign again with the preset the levers chose (the wide
+  trunk): every car with seeds 0, 1, 2 at 100 M env steps (``--budget``), the
+  ``cpu`` preset otherwise as it is.
+
+``select``, ``campaign`` and ``levers`` ran with the preset's network of their time
+(128-128, value layer 128; :data:`NETWORK_2026_12`), pinned in their runs' settings,
+so that they keep their configs (and resume) whatever the preset's default becomes.
 
 Each run lives in ``runs/study/<stage>/<name>`` (ignored by git) and is trained by the
 ordinary trainer: an interrupted run (Ctrl-C, a crash, the end of a session) resumes
@@ -57,6 +66,9 @@ KEEP = (
     "chunks.jsonl",  # this script's own record of each chunk
 )
 DISTS = ("clipped_gaussian", "tanh_gaussian", "beta")
+# The cpu preset's network before the levers stage chose the wide trunk (issue 22):
+# what the select, campaign and levers stages ran with.
+NETWORK_2026_12 = dict(trunk=(128, 128), value_layers=(128,))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +95,12 @@ def select_runs(budget: int) -> list[Run]:
     ]
     for norm, seed, car, dist in grid:
         overrides = dict(
-            car=car, seed=seed, policy_dist=dist, normalize_obs=norm, total_steps=budget
+            NETWORK_2026_12,
+            car=car,
+            seed=seed,
+            policy_dist=dist,
+            normalize_obs=norm,
+            total_steps=budget,
         )
         out.append(Run("select", run_name(car, dist, norm, seed), overrides))
     return out
@@ -98,6 +115,7 @@ def campaign_runs(budget: int, dist: str, norm: bool, cars) -> list[Run]:
                     "campaign",
                     run_name(car, dist, norm, seed, skid),
                     dict(
+                        NETWORK_2026_12,
                         car=car,
                         seed=seed,
                         skid_factor=skid,
@@ -136,8 +154,32 @@ def levers_runs(budget: int, options=None) -> list[Run]:
     for option in options or LEVERS:
         for seed in LEVERS_SEEDS:
             for car in LEVERS_CARS:
-                overrides = dict(LEVERS[option], car=car, seed=seed, total_steps=budget)
+                overrides = dict(
+                    NETWORK_2026_12,
+                    **LEVERS[option],
+                    car=car,
+                    seed=seed,
+                    total_steps=budget,
+                )
                 out.append(Run("levers", f"{option}_{car}_s{seed}", overrides))
+    return out
+
+
+CAMPAIGN2_BUDGET = 100_000_000
+
+
+def campaign2_runs(budget: int, cars) -> list[Run]:
+    """The campaign again (RESULTS.md §5): the cpu preset as it is now, every car in
+    ``cars`` with seeds 0-2, seeds first (so that a stage cut short has every car)."""
+    from a4wd_jax.config import preset
+
+    base = preset("cpu")
+    out = []
+    for seed in CAMPAIGN_SEEDS:
+        for car in cars:
+            name = run_name(car, base.policy_dist, base.normalize_obs, seed)
+            overrides = dict(car=car, seed=seed, total_steps=budget)
+            out.append(Run("campaign2", name, overrides))
     return out
 
 
@@ -1195,17 +1237,13 @@ def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
     return lines
 
 
-def summarize_campaign(figure: Path | None = FIGURE) -> str:
-    """The campaign's section of RESULTS.md. Evaluates every run's best policy whose
-    cached lap is missing or stale (`policy_lap`: this writes ``evaluation/best/``
-    into the run's export) and, with ``figure``, draws the learning curves."""
+def campaign_summaries(stage: str) -> list[dict]:
+    """`run_summary` of every committed run of ``stage`` with its best policy's lap
+    re-driven (`policy_lap`), ordered by car, skid factor and seed."""
     from a4wd_jax.cars import KINDS
-    from a4wd_jax.config import preset
 
-    base = RESULTS / "campaign"
+    base = RESULTS / stage
     dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
-    if not dirs:
-        return "No campaign run is committed yet."
     runs = []
     for d in dirs:
         r = run_summary(d)
@@ -1218,11 +1256,29 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         )
         runs.append(r)
     runs.sort(key=lambda r: (KINDS.index(r["car"]), r["skid_factor"], r["seed"]))
+    return runs
+
+
+def summarize_campaign(
+    figure: Path | None = FIGURE,
+    stage: str = "campaign",
+    lap_out: Path = LAP_FIGURES,
+    setting_note: str = "the `cpu` preset's default, chosen in §1",
+) -> str:
+    """A campaign's section of RESULTS.md (``stage``: ``campaign`` or
+    ``campaign2``). Evaluates every run's best policy whose cached lap is missing
+    or stale (`policy_lap`: this writes ``evaluation/best/`` into the run's export)
+    and, with ``figure``, draws the learning curves."""
+    from a4wd_jax.config import preset
+
+    runs = campaign_summaries(stage)
+    if not runs:
+        return "No run of this stage is committed yet."
     cpu = preset("cpu")
     ev = campaign_evidence(runs, cpu.policy_dist, cpu.normalize_obs)
     setting = cpu.policy_dist + (" + obs norm" if cpu.normalize_obs else "")
     lines = [
-        f"Setting: `{setting}` (the `cpu` preset's default, chosen in §1).",
+        f"Setting: `{setting}` ({setting_note}).",
         "",
         "### Runs",
         "",
@@ -1254,8 +1310,55 @@ def summarize_campaign(figure: Path | None = FIGURE) -> str:
         fig_seed_curves(bands, figure, reference_laps(list(ev.by_car)))
         rel = os.path.relpath(figure, REPO / "experiments")
         lines += ["", f"![learning curves: median and range over seeds]({rel})"]
-        lines += ["", *lap_figures(ev)]
+        lines += ["", *lap_figures(ev, lap_out)]
     return "\n".join(lines)
+
+
+CAMPAIGN2_FIGURE = REPO / "docs" / "results" / "campaign2_learning_curves.png"
+CAMPAIGN2_LAP_FIGURES = REPO / "docs" / "results" / "campaign2"
+
+
+def campaign_comparison(old: list[dict], new: list[dict]) -> list[str]:
+    """Per car, the two campaigns' complete runs of seeds 0-2 (skid 0) side by side:
+    median [min, max] (count) of the best deterministic lap, and the car's QSS lap."""
+    lines = [
+        "| car | campaign (§3, 128-128) best det. lap [s] | campaign2 (256-256) best "
+        "det. lap [s] | QSS standing lap [s] |",
+        "| --- | --- | --- | --- |",
+    ]
+    for car in QSS_STANDING:
+
+        def laps(runs, car=car):
+            return [
+                r["best_lap"]
+                for r in runs
+                if r["car"] == car
+                and r["skid_factor"] == 0
+                and r["seed"] in CAMPAIGN_SEEDS
+                and _complete(r)
+            ]
+
+        lines.append(
+            f"| {car} | {_median_range(laps(old))} | {_median_range(laps(new))} | "
+            f"{QSS_STANDING[car]:.2f} |"
+        )
+    return lines
+
+
+def summarize_campaign2(figure: Path | None = CAMPAIGN2_FIGURE) -> str:
+    """RESULTS.md §5: the new campaign's section and the two campaigns side by side."""
+    new = campaign_summaries("campaign2")
+    section = summarize_campaign(
+        figure,
+        "campaign2",
+        CAMPAIGN2_LAP_FIGURES,
+        "the `cpu` preset's default; network 256-256 (+256), chosen in §4",
+    )
+    if not new:
+        return section
+    old = campaign_summaries("campaign")
+    head = ["### Beside the first campaign (complete runs only)", ""]
+    return "\n".join([*head, *campaign_comparison(old, new), "", section])
 
 
 # ------------------------------------------------------------------------------------
@@ -1362,6 +1465,8 @@ BEGIN, END = "<!-- select:begin -->", "<!-- select:end -->"
 
 
 CAMPAIGN_BEGIN, CAMPAIGN_END = "<!-- campaign:begin -->", "<!-- campaign:end -->"
+CAMPAIGN2_BEGIN = "<!-- campaign2:begin -->"
+CAMPAIGN2_END = "<!-- campaign2:end -->"
 
 
 def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
@@ -1383,7 +1488,9 @@ def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("stage", choices=["select", "campaign", "levers", "summarize"])
+    p.add_argument(
+        "stage", choices=["select", "campaign", "levers", "campaign2", "summarize"]
+    )
     p.add_argument(
         "--worker",
         default="0/1",
@@ -1423,10 +1530,13 @@ def main(argv=None) -> int:
         print(campaign)
         levers = summarize_levers()
         print(levers)
+        campaign2 = summarize_campaign2(CAMPAIGN2_FIGURE if args.write else None)
+        print(campaign2)
         if args.write:
             write_results(table)
             write_results(campaign, CAMPAIGN_BEGIN, CAMPAIGN_END)
             write_results(levers, LEVERS_BEGIN, LEVERS_END)
+            write_results(campaign2, CAMPAIGN2_BEGIN, CAMPAIGN2_END)
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)
@@ -1443,12 +1553,15 @@ def main(argv=None) -> int:
         unknown = [c for c in cars if c not in KINDS]
         if unknown:
             p.error(f"--cars: unknown car(s) {unknown}: expected some of {list(KINDS)}")
-        from a4wd_jax.config import preset
+        if args.stage == "campaign2":
+            runs = campaign2_runs(args.budget or CAMPAIGN2_BUDGET, cars)
+        else:
+            from a4wd_jax.config import preset
 
-        base = preset("cpu")
-        dist = args.dist or base.policy_dist
-        norm = base.normalize_obs if args.norm is None else args.norm
-        runs = campaign_runs(args.budget or 100_000_000, dist, norm, cars)
+            base = preset("cpu")
+            dist = args.dist or base.policy_dist
+            norm = base.normalize_obs if args.norm is None else args.norm
+            runs = campaign_runs(args.budget or 100_000_000, dist, norm, cars)
     runs = [r for r in runs if r.name.startswith(args.only)]
     try:
         worker, workers = (int(x) for x in args.worker.split("/"))

@@ -39,7 +39,8 @@ def test_network_flops_of_the_paper_preset_by_hand():
 
 
 def test_network_flops_of_the_cpu_preset_by_hand():
-    macs = 28 * 128 + 128 * 128 + 128 * 5 + 128 * 128 + 128 * 1
+    # 28 observations -> 256 -> 256 -> 5 actions, and the value path 256 -> 256 -> 1
+    macs = 28 * 256 + 256 * 256 + 256 * 5 + 256 * 256 + 256 * 1
     flops = bench_measures().network_flops("cpu")
     assert flops["flops_per_env_step"] == 2 * macs * (1 + 3 * 4)
 

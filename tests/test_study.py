@@ -484,3 +484,48 @@ def test_stale_lap_figures_are_dropped_and_drawn_ones_kept(study, tmp_path):
     assert study.drop_stale_figures(tmp_path, figures) == sorted(stale)
     assert all(f.exists() for f in [*drawn, turn, tmp_path / "analysis.json"])
     assert not any(f.exists() for f in stale)
+
+
+def test_every_committed_run_keeps_the_config_its_stage_gives_it(study):
+    """A change of the preset's defaults (the levers stage widened the cpu trunk)
+    must not change what a committed run's stage asks for: a resume compares the
+    two and refuses a difference."""
+    from a4wd_jax import config as cfg
+
+    stages = (
+        study.select_runs(20_000_000),
+        study.campaign_runs(100_000_000, "clipped_gaussian", False, study.LEVERS_CARS),
+        study.levers_runs(study.LEVERS_BUDGET),
+        study.campaign2_runs(study.CAMPAIGN2_BUDGET, study.LEVERS_CARS),
+    )
+    checked = {}
+    for runs in stages:
+        for r in runs:
+            path = study.RESULTS / r.stage / r.name / "config.json"
+            if path.exists():
+                saved = cfg.TrainConfig.from_json(path.read_text())
+                assert saved == cfg.preset("cpu", **r.overrides).validate(), r.name
+                checked[r.stage] = checked.get(r.stage, 0) + 1
+    if not (study.RESULTS / "levers").exists():
+        pytest.skip("no committed results in this checkout")
+    # (every run of the three earlier stages is committed)
+    assert checked["select"] == 24 and checked["campaign"] == 12
+    assert checked["levers"] >= 29
+
+
+def test_campaign2_is_every_car_and_seed_on_the_preset_as_it_is(study):
+    from a4wd_jax import config as cfg
+
+    runs = study.campaign2_runs(5000, ("active", "passive"))
+    assert [r.name for r in runs] == [
+        f"{car}_clipped_gaussian_s{seed}"
+        for seed in (0, 1, 2)
+        for car in ("active", "passive")
+    ]
+    for r in runs:
+        assert r.stage == "campaign2"
+        assert set(r.overrides) == {"car", "seed", "total_steps"}
+        c = cfg.preset("cpu", **r.overrides)
+        assert c.trunk == (256, 256) and c.value_layers == (256,)
+    old = study.campaign_runs(5000, "clipped_gaussian", False, ("active",))
+    assert all(cfg.preset("cpu", **r.overrides).trunk == (128, 128) for r in old)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from a4wd_jax import config as cfg
-from a4wd_jax import rundir, train
+from a4wd_jax import ppo, rundir, train
 from a4wd_jax import track as trk
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,6 +89,48 @@ def test_resume_continues_bit_for_bit(oval, tmp_path, options):
         assert {k: v for k, v in x.items() if k not in skip} == {
             k: v for k, v in y.items() if k not in skip
         }
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"normalize_obs": True, "use_sde": True}],
+    ids=["sb3", "obs_norm_gsde"],
+)
+def test_the_stagger_holds_each_env_for_its_offset_and_learns_nothing(oval, options):
+    """The stagger runs through the training program: env i moves for the whole
+    stagger (2 calls of 8 steps) less its own offset, and nothing else changes."""
+    config = tiny(oval, rollout_steps=8, stagger_steps=12, num_envs=16, **options)
+    trainer = train.Trainer(config)
+    assert ppo.stagger_calls(config) == 2  # 12 steps in whole calls of 8: 16 steps
+    before, start = trainer._init(jax.random.PRNGKey(3))
+    offsets = np.asarray(start.hold)
+    assert offsets.min() >= 0 and offsets.max() <= 11 and len(set(offsets)) > 3
+    after = trainer.init(3)
+    episode = after.env_state.info["episode_metrics"]
+    # (16 steps of the tiny oval from standing: no episode ends, so the episode
+    # length counts every step an env moved)
+    assert not np.any(np.asarray(after.env_state.info["episode_done"]))
+    np.testing.assert_array_equal(np.asarray(episode["length"]), 16 - offsets)
+    for name in ("params", "opt_state", "obs_stats", "env_steps", "iteration"):
+        for x, y in zip(
+            jax.tree_util.tree_leaves(getattr(before, name)),
+            jax.tree_util.tree_leaves(getattr(after, name)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+
+
+def test_no_stagger_starts_from_the_reset(oval):
+    config = tiny(oval, stagger_steps=0)
+    trainer = train.Trainer(config)
+    assert ppo.stagger_calls(config) == 0
+    before, _ = trainer._init(jax.random.PRNGKey(0))
+    for x, y in zip(
+        jax.tree_util.tree_leaves(before),
+        jax.tree_util.tree_leaves(trainer.init(0)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_a_deadline_stops_after_the_call_that_reaches_it(oval, tmp_path):

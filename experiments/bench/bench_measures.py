@@ -237,7 +237,7 @@ def train_loop(preset: str, envs: int, iterations: int) -> dict:
     return {"env_steps_per_s": steps / dt, "batch_size": config.batch_size}
 
 
-def compile_times(preset: str, envs: int) -> dict:
+def compile_times(preset: str, envs: int, overrides: dict | None = None) -> dict:
     """Seconds to trace, lower and compile the programs a fresh training run of
     ``preset`` compiles before it trains: the initial state (reset and stagger),
     the training iteration and the evaluation's laps, on a cold start (no cache).
@@ -248,7 +248,8 @@ def compile_times(preset: str, envs: int) -> dict:
     its wall time; else the sum of each program lowered and compiled in turn, as
     its first call would (``sum_s``; the initial state's own run left out). The
     per-program seconds are each program's own (``trace_lower_s``,
-    ``compile_s``; compiles in threads overlap).
+    ``compile_s``; compiles in threads overlap). ``overrides``: config fields
+    (JSON values; lists become tuples) set on the preset, as ``--set`` does.
     """
     import jax
     import jax.numpy as jnp
@@ -256,7 +257,10 @@ def compile_times(preset: str, envs: int) -> dict:
     from a4wd_jax import config as cfg
     from a4wd_jax import train
 
-    config = cfg.preset(preset, num_envs=envs)
+    fields = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in (overrides or {}).items()
+    }
+    config = cfg.preset(preset, num_envs=envs, **fields)
     t0 = time.perf_counter()
     trainer = train.Trainer(config)
     out: dict = {"build_s": time.perf_counter() - t0}

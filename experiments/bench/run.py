@@ -41,6 +41,11 @@ REFERENCE = "44e409f"  # the last commit before issue 24's compile-time work
 E2E_STEPS = 1_048_576
 # Consecutive compiled iterations averaged per preset (paper: ~40 s each here).
 LOOP_ITERATIONS = {"cpu": 8, "paper": 2}
+# The compile and end-to-end targets (issue 24) are the `cpu` preset's as it was when
+# they were set: its 128-128 network (+128), the preset's until the levers stage of
+# issue 22 widened it. Both contenders (today and the reference commit) get it, so
+# that the ratio compares the same programs' work.
+CPU_TARGET_NETWORK = {"trunk": [128, 128], "value_layers": [128]}
 # The targets: (name, what is divided by what, the bound on the median ratio).
 TARGETS = {
     "env_vs_torcs": (
@@ -219,12 +224,15 @@ def per_core(log: Log, root: Path, spec: dict, cores: int) -> dict:
 def train_end_to_end(log: Log, label: str, root: Path, preset: str, envs: int) -> dict:
     """Wall time of ``python -m a4wd_jax.train`` for `E2E_STEPS` env steps, cold."""
     spec = {"kind": "train_end_to_end", "preset": preset, "envs": envs}
+    spec["overrides"] = CPU_TARGET_NETWORK
     before, t0 = host.load_average(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "a4wd_jax.train", "--preset", preset]
         cmd += ["--envs", str(envs), "--total-steps", str(E2E_STEPS), "--out", str(out)]
         cmd += ["--eval-every", str(E2E_STEPS // 2), "--no-progress"]
+        for field, value in CPU_TARGET_NETWORK.items():
+            cmd += ["--set", f"{field}={json.dumps(value)}"]
         t1 = time.perf_counter()
         proc = subprocess.run(
             cmd, cwd=root, env=_cold_env(root), capture_output=True, text=True
@@ -301,6 +309,7 @@ def repeat(log: Log, args, roots: dict, r: int) -> dict:
     out["lidar"], out["lidar_baseline"] = pair("lidar", lid, b="baseline")
     if not args.no_train:
         spec = {"kind": "compile_times", "preset": "cpu", "envs": args.at}
+        spec["overrides"] = CPU_TARGET_NETWORK
         out["compile"], out["compile_reference"] = pair("compile", spec)
         order = ("today", "reference") if r % 2 == 0 else ("reference", "today")
         for k in order:
