@@ -16,6 +16,11 @@ before any run):
 * ``campaign2``: the campaign again with the preset the levers chose (the wide
   trunk): every car with seeds 0, 1, 2 at 100 M env steps (``--budget``), the
   ``cpu`` preset otherwise as it is.
+* ``long``: the active and the passive car's ``campaign2`` seed-0 runs continued to
+  500 M env steps (:data:`LONG_CARS`): each starts from its ``campaign2`` run's
+  final checkpoint, which that run's export keeps for it, with only ``total_steps``
+  changed (a field a resume may change; the cpu preset's learning-rate horizon is
+  fixed at 5e7, so nothing else depends on the budget).
 
 ``select``, ``campaign`` and ``levers`` ran with the preset's network of their time
 (128-128, value layer 128; :data:`NETWORK_2026_12`), pinned in their runs' settings,
@@ -183,6 +188,59 @@ def campaign2_runs(budget: int, cars) -> list[Run]:
     return out
 
 
+LONG_BUDGET = 500_000_000
+LONG_CARS = ("active", "passive")
+LONG_SEED = 0
+
+
+def long_runs(budget: int) -> list[Run]:
+    """The long runs (issue 22): each a ``campaign2`` run continued to ``budget``."""
+    return [
+        Run("long", r.name, dict(r.overrides, total_steps=budget))
+        for r in campaign2_runs(CAMPAIGN2_BUDGET, LONG_CARS)
+        if r.overrides["seed"] == LONG_SEED
+    ]
+
+
+def continues(run: Run) -> Run | None:
+    """The run that ``run`` continues (a ``long`` run's ``campaign2`` run), or None."""
+    if run.stage != "long":
+        return None
+    return Run("campaign2", run.name, dict(run.overrides, total_steps=CAMPAIGN2_BUDGET))
+
+
+def continued(run: Run) -> bool:
+    """Whether a ``long`` run continues ``run`` (so its export keeps its checkpoint
+    when complete)."""
+    return any(continues(r) == run for r in long_runs(LONG_BUDGET))
+
+
+def start_from_continued(run: Run) -> bool:
+    """Start a ``long`` run that has no directory or export yet from a copy of the
+    complete ``campaign2`` run it continues (its export's final checkpoint); True if
+    it did. Raises SystemExit while that run is not complete."""
+    base = continues(run)
+    dst = RUNS / run.stage / run.name
+    if base is None or dst.exists() or (RESULTS / run.stage / run.name).exists():
+        return False
+    src = RESULTS / base.stage / base.name
+    budget = base.overrides["total_steps"]
+    if not (src / rundir.CHECKPOINT).exists() or exported_steps(base) < budget:
+        raise SystemExit(
+            f"{run.stage}/{run.name} continues {base.stage}/{base.name}, which is not "
+            f"complete with its checkpoint in {src} yet: train it first"
+        )
+    tmp = dst.with_name(dst.name + ".starting")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for rel in KEEP + RESUME:
+        if (src / rel).exists():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src / rel, tmp / rel)
+    tmp.replace(dst)
+    print(f"   started {dst} from {src} at {budget / 1e6:.0f} M", flush=True)
+    return True
+
+
 # What a run that is not complete also exports, so that another machine (a later
 # session) resumes it: the checkpoint and the files a resume reads besides KEEP.
 RESUME = (rundir.RUN, rundir.CHECKPOINT, rundir.BEST_AT_CHECKPOINT)
@@ -191,11 +249,13 @@ RESUME = (rundir.RUN, rundir.CHECKPOINT, rundir.BEST_AT_CHECKPOINT)
 def export(run: Run, complete: bool = False) -> Path:
     """Copy the run's small results into experiments/results/<stage>/<name>.
 
-    An incomplete run also exports its checkpoint (RESUME); a complete one drops it.
+    An incomplete run also exports its checkpoint (RESUME); a complete one drops it,
+    unless a ``long`` run continues it (:func:`continued`).
     """
     src, dst = RUNS / run.stage / run.name, RESULTS / run.stage / run.name
+    drop = complete and not continued(run)
     for rel in KEEP + RESUME:
-        if rel in RESUME and complete:
+        if rel in RESUME and drop:
             (dst / rel).unlink(missing_ok=True)
         elif (src / rel).exists():
             (dst / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -253,7 +313,7 @@ def train_run(run: Run, deadline: float) -> bool:
     config = cfg.preset("cpu", **run.overrides).validate()
     if RunDir(run_dir).in_use():
         raise SystemExit(f"{run_dir} is in use by another process (see its run.lock)")
-    restore(run)
+    restore(run) or start_from_continued(run)
     resume = RunDir(run_dir).has_checkpoint()
     if not resume and exported_steps(run) >= config.total_steps:
         return True  # complete in the committed export
@@ -262,6 +322,8 @@ def train_run(run: Run, deadline: float) -> bool:
         shutil.rmtree(run_dir)
     if resume:
         saved = cfg.TrainConfig.from_json((run_dir / rundir.CONFIG).read_text())
+        if continues(run):  # a long run: only its budget differs from its start's
+            saved = dataclasses.replace(saved, total_steps=config.total_steps)
         if saved != config:
             raise SystemExit(f"{run_dir}: its config.json differs from the study's")
         if steps_done(run_dir) >= config.total_steps:
@@ -1489,7 +1551,8 @@ def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument(
-        "stage", choices=["select", "campaign", "levers", "campaign2", "summarize"]
+        "stage",
+        choices=["select", "campaign", "levers", "campaign2", "long", "summarize"],
     )
     p.add_argument(
         "--worker",
@@ -1540,6 +1603,8 @@ def main(argv=None) -> int:
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)
+    elif args.stage == "long":
+        runs = long_runs(args.budget or LONG_BUDGET)
     elif args.stage == "levers":
         options = [o for o in args.options.split(",") if o] or None
         unknown = [o for o in options or () if o not in LEVERS]

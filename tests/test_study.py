@@ -5,6 +5,7 @@ import importlib.util
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -529,3 +530,50 @@ def test_campaign2_is_every_car_and_seed_on_the_preset_as_it_is(study):
         assert c.trunk == (256, 256) and c.value_layers == (256,)
     old = study.campaign_runs(5000, "clipped_gaussian", False, ("active",))
     assert all(cfg.preset("cpu", **r.overrides).trunk == (128, 128) for r in old)
+
+
+def test_long_runs_continue_campaign2_seed_0_of_two_cars(study, tmp_path, monkeypatch):
+    """A long run starts from its campaign2 run's final checkpoint (kept by that
+    run's export when complete), and refuses to start before that run is complete."""
+    monkeypatch.setattr(study, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(study, "RUNS", tmp_path / "runs")
+    runs = study.long_runs(500)
+    assert [(r.overrides["car"], r.overrides["seed"]) for r in runs] == [
+        ("active", 0),
+        ("passive", 0),
+    ]
+    base = study.continues(runs[0])
+    assert base.stage == "campaign2" and base.name == runs[0].name
+    assert base.overrides == dict(runs[0].overrides, total_steps=study.CAMPAIGN2_BUDGET)
+    others = study.campaign2_runs(study.CAMPAIGN2_BUDGET, study.LEVERS_CARS)
+    kept = [r.name for r in others if study.continued(r)]
+    assert kept == ["active_clipped_gaussian_s0", "passive_clipped_gaussian_s0"]
+
+    # The campaign2 run, complete: its export keeps the checkpoint.
+    src = study.RUNS / "campaign2" / base.name
+    src.mkdir(parents=True)
+    for name in (*study.KEEP, *study.RESUME):
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        (src / name).write_text(name)
+    budget = study.CAMPAIGN2_BUDGET
+    (src / "metrics.csv").write_text(f"iteration,env_steps\n1,{budget // 2}\n")
+    study.export(base, complete=True)
+    exported = study.RESULTS / "campaign2" / base.name
+    with pytest.raises(SystemExit, match="not complete"):
+        study.start_from_continued(runs[0])  # the export stops at half its budget
+    (src / "metrics.csv").write_text(f"iteration,env_steps\n2,{budget}\n")
+    study.export(base, complete=True)
+    assert (exported / "checkpoint.msgpack").read_text() == "checkpoint.msgpack"
+    assert study.start_from_continued(runs[0])
+    started = study.RUNS / "long" / runs[0].name
+    assert (started / "checkpoint.msgpack").read_text() == "checkpoint.msgpack"
+    assert (started / "metrics.csv").read_text().endswith(f"2,{budget}\n")
+    assert not study.start_from_continued(runs[0])  # started already: left alone
+    # A run no long run continues drops its checkpoint when complete.
+    other = next(r for r in others if not study.continued(r))
+    (study.RUNS / "campaign2" / other.name).mkdir(parents=True)
+    shutil.copytree(src, study.RUNS / "campaign2" / other.name, dirs_exist_ok=True)
+    study.export(other, complete=True)
+    assert not (
+        study.RESULTS / "campaign2" / other.name / "checkpoint.msgpack"
+    ).exists()
