@@ -577,3 +577,37 @@ def test_long_runs_continue_campaign2_seed_0_of_two_cars(study, tmp_path, monkey
     assert not (
         study.RESULTS / "campaign2" / other.name / "checkpoint.msgpack"
     ).exists()
+
+
+def test_the_two_campaigns_side_by_side_by_hand(study):
+    """Complete runs of seeds 0-2 at skid 0 only: median [min, max] (count) per car."""
+
+    def run(car, seed, lap, steps=100, skid=0.0):
+        return dict(
+            car=car, seed=seed, best_lap=lap, env_steps=steps, budget=100,
+            skid_factor=skid,
+        )  # fmt: skip
+
+    old = [
+        run("active", 0, 91.0),
+        run("active", 1, 88.0),
+        run("active", 2, 89.0),
+        run("active", 0, 80.0, skid=0.3),  # another tyre: not counted
+        run("passive", 0, 85.0),
+    ]
+    new = [
+        run("active", 0, 86.0),
+        run("active", 1, 84.0, steps=60),  # not complete: not counted
+        run("passive", 0, 83.5),
+        run("passive", 1, 84.5),
+    ]
+    lines = study.campaign_comparison(old, new)
+    assert (
+        lines[2]
+        == "| active | 89.00 [88.00, 91.00] (3) | 86.00 [86.00, 86.00] (1) | 73.75 |"
+    )
+    assert (
+        lines[3]
+        == "| passive | 85.00 [85.00, 85.00] (1) | 84.00 [83.50, 84.50] (2) | 75.01 |"
+    )
+    assert lines[4] == "| fixed_split | - | - | 74.38 |"
