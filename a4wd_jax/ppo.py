@@ -241,6 +241,20 @@ def minibatch_step(params, opt_state, batch: Batch, apply_fn, optimizer, config,
     return optax.apply_updates(params, updates), opt_state, metrics
 
 
+# The metrics `update` returns, each a float32 mean (:func:`loss_fn`'s terms and the
+# gradient's norm): what an iteration without learning reports as zeros (the
+# iteration's `lax.cond` refuses a branch whose metrics differ from these).
+UPDATE_METRICS = (
+    "loss",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "grad_norm",
+)
+
+
 def epoch(
     params, opt_state, data: Batch, key, apply_fn, optimizer, config, shard=_identity
 ):
@@ -565,9 +579,8 @@ def make_iteration(env, apply_fn, optimizer, config, shard=_identity):
                 ts.params, ts.opt_state, data, k_upd, apply, optimizer, config, shard
             )
 
-        def skip():
-            shapes = jax.eval_shape(learn)[2]
-            zeros = jax.tree_util.tree_map(lambda x: jnp.zeros_like(x), shapes)
+        def skip():  # (no second trace of the update for its metrics' shapes)
+            zeros = {k: jnp.zeros((), jnp.float32) for k in UPDATE_METRICS}
             return ts.params, ts.opt_state, zeros
 
         params, opt_state, metrics = jax.lax.cond(warmup.learn, learn, skip)

@@ -150,8 +150,9 @@ class Trainer(PolicyEvaluator):
     def state_template(self):
         """The training state's shapes, dtypes and shardings, without computing it.
 
-        ``jax.eval_shape`` of :meth:`init` (nothing is compiled or run): what a
-        checkpoint is restored onto. Leaves with a leading env axis are split over
+        ``jax.eval_shape`` of the initial state before the stagger (nothing is
+        compiled or run; the stagger keeps every shape): what a checkpoint is
+        restored onto. Leaves with a leading env axis are split over
         the mesh, the rest replicated.
         """
         shapes = jax.eval_shape(self._init, jax.random.PRNGKey(0))[0]

@@ -239,7 +239,8 @@ def train_loop(preset: str, envs: int, iterations: int) -> dict:
 
 def compile_times(preset: str, envs: int, overrides: dict | None = None) -> dict:
     """Seconds to trace, lower and compile the programs a fresh training run of
-    ``preset`` compiles before it trains: the initial state (reset and stagger),
+    ``preset`` compiles before it trains: the initial state (the reset; the stagger
+    runs through the iteration's program where the checkout has ``ppo.Warmup``),
     the training iteration and the evaluation's laps, on a cold start (no cache).
 
     ``total_s`` is the wall time of building the trainer and compiling them, as
