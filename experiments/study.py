@@ -215,10 +215,15 @@ def continued(run: Run) -> bool:
     return any(continues(r) == run for r in long_runs(LONG_BUDGET))
 
 
+class NotStartableError(Exception):
+    """A run that cannot start yet (a ``long`` run before its ``campaign2`` run is
+    complete): the stage goes on with its other runs."""
+
+
 def start_from_continued(run: Run) -> bool:
     """Start a ``long`` run that has no directory or export yet from a copy of the
     complete ``campaign2`` run it continues (its export's final checkpoint); True if
-    it did. Raises SystemExit while that run is not complete."""
+    it did. Raises NotStartableError while that run is not complete."""
     base = continues(run)
     dst = RUNS / run.stage / run.name
     if base is None or dst.exists() or (RESULTS / run.stage / run.name).exists():
@@ -226,7 +231,7 @@ def start_from_continued(run: Run) -> bool:
     src = RESULTS / base.stage / base.name
     budget = base.overrides["total_steps"]
     if not (src / rundir.CHECKPOINT).exists() or exported_steps(base) < budget:
-        raise SystemExit(
+        raise NotStartableError(
             f"{run.stage}/{run.name} continues {base.stage}/{base.name}, which is not "
             f"complete with its checkpoint in {src} yet: train it first"
         )
@@ -1646,7 +1651,11 @@ def main(argv=None) -> int:
             print("time limit reached; call again to continue")
             return 0
         print(f"== {r.stage}/{r.name}", flush=True)
-        complete = train_run(r, deadline)
+        try:
+            complete = train_run(r, deadline)
+        except NotStartableError as e:
+            print(f"   not started: {e}", flush=True)
+            continue
         interrupted = not complete and time.time() < deadline
         done = max(steps_done(RUNS / r.stage / r.name), exported_steps(r))
         print(

@@ -559,7 +559,7 @@ def test_long_runs_continue_campaign2_seed_0_of_two_cars(study, tmp_path, monkey
     (src / "metrics.csv").write_text(f"iteration,env_steps\n1,{budget // 2}\n")
     study.export(base, complete=True)
     exported = study.RESULTS / "campaign2" / base.name
-    with pytest.raises(SystemExit, match="not complete"):
+    with pytest.raises(study.NotStartableError, match="not complete"):
         study.start_from_continued(runs[0])  # the export stops at half its budget
     (src / "metrics.csv").write_text(f"iteration,env_steps\n2,{budget}\n")
     study.export(base, complete=True)
@@ -611,3 +611,14 @@ def test_the_two_campaigns_side_by_side_by_hand(study):
         == "| passive | 85.00 [85.00, 85.00] (1) | 84.00 [83.50, 84.50] (2) | 75.01 |"
     )
     assert lines[4] == "| fixed_split | - | - | 74.38 |"
+
+
+def test_the_long_stage_skips_a_run_whose_start_is_not_complete(
+    study, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(study, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(study, "RUNS", tmp_path / "runs")
+    assert study.main(["long"]) == 0  # neither car's campaign2 run exists: both wait
+    out = capsys.readouterr().out
+    assert out.count("not started:") == 2
+    assert not (tmp_path / "runs" / "long").exists()
