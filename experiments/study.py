@@ -1248,13 +1248,13 @@ def campaign_evidence(runs: list[dict], dist: str, norm: bool) -> Evidence:
 
 def median_seed_laps(ev: Evidence) -> dict[str, tuple[int, Path]]:
     """Per car the seed whose best-policy lap is the median of the finished ones
-    (of two, the faster) and that lap's telemetry file."""
+    of its complete runs (of two, the faster) and that lap's telemetry file."""
     out = {}
     for car, rs in ev.by_car.items():
         laps = []
         for r in rs:
             path = r["dir"] / rundir.EVALUATION / "best" / lap_results.lap_file(0)
-            if _finished(r.get("best_now")) and path.exists():
+            if _complete(r) and _finished(r.get("best_now")) and path.exists():
                 laps.append((r["best_now"]["lap_time"], r["seed"], path))
         if laps:
             laps.sort()

@@ -342,7 +342,7 @@ def test_pin_eval_isa_adds_the_flag_once_and_only_before_the_backend_starts(stud
 
 
 def test_median_seed_lap_is_picked_per_car(study, tmp_path):
-    def run(car, seed, lap):
+    def run(car, seed, lap, steps=100):
         d = tmp_path / f"{car}{seed}"
         (d / "evaluation" / "best").mkdir(parents=True)
         (d / "evaluation" / "best" / "lap_0.npz").write_bytes(b"")
@@ -352,6 +352,8 @@ def test_median_seed_lap_is_picked_per_car(study, tmp_path):
             "seed": seed,
             "dir": d,
             "best_now": {"finished": finished, "lap_time": lap},
+            "env_steps": steps,
+            "budget": 100,
         }
 
     by_car = {
@@ -365,10 +367,14 @@ def test_median_seed_lap_is_picked_per_car(study, tmp_path):
             run("passive", 1, 95.0),
             run("passive", 2, 93.0),
         ],
-        "fixed_split": [run("fixed_split", 0, math.nan)],
+        "fixed_split": [
+            run("fixed_split", 0, math.nan),
+            run("fixed_split", 1, 85.0, 50),
+        ],
     }
     picks = study.median_seed_laps(study.Evidence(by_car, {}))
-    # active: (88, 90, 92) -> 90, seed 0; passive: two finished -> the faster, seed 2.
+    # active: (88, 90, 92) -> 90, seed 0; passive: two finished -> the faster, seed 2;
+    # fixed split: its one finished lap belongs to a run not complete.
     assert {c: s for c, (s, _) in picks.items()} == {"active": 0, "passive": 2}
     assert (
         picks["active"][1] == tmp_path / "active0" / "evaluation" / "best" / "lap_0.npz"
