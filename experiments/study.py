@@ -235,13 +235,7 @@ def start_from_continued(run: Run) -> bool:
             f"{run.stage}/{run.name} continues {base.stage}/{base.name}, which is not "
             f"complete with its checkpoint in {src} yet: train it first"
         )
-    tmp = dst.with_name(dst.name + ".starting")
-    shutil.rmtree(tmp, ignore_errors=True)
-    for rel in KEEP + RESUME:
-        if (src / rel).exists():
-            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src / rel, tmp / rel)
-    tmp.replace(dst)
+    _copy_run_files(src, dst, ".starting")
     print(f"   started {dst} from {src} at {budget / 1e6:.0f} M", flush=True)
     return True
 
@@ -270,18 +264,24 @@ def export(run: Run, complete: bool = False) -> Path:
     return dst
 
 
-def restore(run: Run) -> bool:
-    """Rebuild a lost run directory from its export's checkpoint; True if it did."""
-    src, dst = RESULTS / run.stage / run.name, RUNS / run.stage / run.name
-    if dst.exists() or not (src / rundir.CHECKPOINT).exists():
-        return False
-    tmp = dst.with_name(dst.name + ".restoring")
+def _copy_run_files(src: Path, dst: Path, suffix: str) -> None:
+    """Copy an export's KEEP and RESUME files into a new run directory ``dst``
+    (through ``dst`` + ``suffix``, renamed when whole)."""
+    tmp = dst.with_name(dst.name + suffix)
     shutil.rmtree(tmp, ignore_errors=True)
     for rel in KEEP + RESUME:
         if (src / rel).exists():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src / rel, tmp / rel)
     tmp.replace(dst)
+
+
+def restore(run: Run) -> bool:
+    """Rebuild a lost run directory from its export's checkpoint; True if it did."""
+    src, dst = RESULTS / run.stage / run.name, RUNS / run.stage / run.name
+    if dst.exists() or not (src / rundir.CHECKPOINT).exists():
+        return False
+    _copy_run_files(src, dst, ".restoring")
     print(f"   restored {dst} from {src}", flush=True)
     return True
 
