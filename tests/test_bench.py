@@ -223,3 +223,20 @@ def test_a_protocol_1_results_file_becomes_one_history_line(tmp_path):
     assert line["machine"] == {"cpu": "AMD EPYC", "cores": 2, "platform": "P1"}
     assert line["medians"] == {"env_vs_torcs": 4.94, "lidar": 5.08}
     assert bench_run().previous_history(tmp_path / "missing.json") == []
+
+
+def test_the_readme_quotes_the_latest_protocol_run():
+    """The README's throughput lines are one run's: the latest in RESULTS.json, its
+    commit and date, and each target's median with its min-max range (as the
+    README writes them, two decimals)."""
+    results = json.loads((BENCH / "RESULTS.json").read_text())
+    readme = (BENCH.parents[1] / "README.md").read_text()
+    section = readme.split("### Throughput", 1)[1].split("\n## ", 1)[0]
+    text = " ".join(section.split())  # the paragraph's line breaks do not count
+    assert results["commit"] in text
+    assert results["date"][:10] in text
+    for name, target in results["targets"].items():
+        median = f"{target['median']:.2f} x"
+        spread = f"({target['min']:.2f}-{target['max']:.2f})"
+        assert median in text, (name, median)
+        assert spread in text, (name, spread)
