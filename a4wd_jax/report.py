@@ -480,13 +480,22 @@ def fig_learning(sources, path: Path) -> Path:
     return _save(fig, path)
 
 
-def fig_seed_curves(bands: dict, path: Path, references: dict | None = None) -> Path:
+def fig_seed_curves(
+    bands: dict,
+    path: Path,
+    references: dict | None = None,
+    title: str | None = None,
+    marks: dict | None = None,
+) -> Path:
     """Deterministic lap time and distance against env steps, per car the median
     over seeds (line) and their range (band); ``bands``: car -> ``{"lap_time":
     seed_band, "distance": seed_band}`` (:func:`a4wd_jax.analysis.seed_band`), with
     optionally ``"lap_points"``: each seed's ``(steps, lap times)``, drawn as dots.
     ``references``: car -> {label: lap time [s]} (e.g. its QSS and classical
-    controller laps), drawn as horizontal lines in the car's colour."""
+    controller laps), drawn as horizontal lines in the car's colour. ``title``
+    replaces the default one (which describes several seeds per car); ``marks``:
+    label -> env steps, drawn as vertical lines (e.g. where a longer run resumed
+    a shorter one)."""
     fig, (ax_t, ax_d) = plt.subplots(2, 1, figsize=(10, 7.5), sharex=True)
     for i, (car, b) in enumerate(bands.items()):
         color = RUN_COLORS[i % len(RUN_COLORS)]
@@ -494,7 +503,13 @@ def fig_seed_curves(bands: dict, path: Path, references: dict | None = None) -> 
             band = b[key]
             med = np.where(np.isfinite(band["median"]), band["median"], np.nan)
             n = int(band["n"].max()) if band["n"].size else 0
-            ax.plot(band["steps"], med, color=color, lw=1.6, label=f"{car} ({n} seeds)")
+            ax.plot(
+                band["steps"],
+                med,
+                color=color,
+                lw=1.6,
+                label=f"{car} ({n} seed{'' if n == 1 else 's'})",
+            )
             ax.fill_between(
                 band["steps"], band["low"], band["high"], color=color, alpha=0.18, lw=0
             )
@@ -507,12 +522,20 @@ def fig_seed_curves(bands: dict, path: Path, references: dict | None = None) -> 
             ax_t.axhline(
                 lap, color=color, lw=1.0, ls=styles[j % 3], label=f"{car} {label}"
             )
+    for label, steps in (marks or {}).items():
+        for ax in (ax_t, ax_d):
+            ax.axvline(steps, color="0.4", lw=0.8, ls="--")
+        ax_t.annotate(
+            label, (steps, 0.0), xycoords=("data", "axes fraction"),
+            xytext=(-3, 4), textcoords="offset points", fontsize=8, color="0.3",
+            ha="right",
+        )  # fmt: skip
     ax_t.set_ylabel("deterministic lap time [s]")
-    ax_t.set_title(
+    default = (
         "median over seeds (line; a lap not finished counts as infinitely slow), "
-        "range of the finished (band), each seed's finished laps (dots)",
-        fontsize=9,
+        "range of the finished (band), each seed's finished laps (dots)"
     )
+    ax_t.set_title(title or default, fontsize=9)
     ax_d.set_ylabel("deterministic lap distance [m]")
     ax_d.set_xlabel("env steps")
     for ax in (ax_t, ax_d):

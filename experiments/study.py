@@ -1429,6 +1429,205 @@ def summarize_campaign2(figure: Path | None = CAMPAIGN2_FIGURE) -> str:
 
 
 # ------------------------------------------------------------------------------------
+# The long runs' summary (RESULTS.md §5, stage ``long``)
+
+LONG_FIGURE = REPO / "docs" / "results" / "long_learning_curves.png"
+MEDIAN = "lap_time_median"  # an evaluation's median of 5 offset laps
+LONG_MILESTONES = (100_000_000, 200_000_000, 300_000_000, 400_000_000, 500_000_000)
+
+
+def reached_at(rows: list[dict], milestone: int) -> int | None:
+    """The env steps of a run's first iteration at or past ``milestone`` (a budget
+    of ``milestone`` ends there, as the ``campaign2`` runs did at 100 M), or None
+    when the run has not got that far."""
+    return next(
+        (s for r in rows if (s := int(float(r["env_steps"]))) >= milestone), None
+    )
+
+
+def best_eval_by(evals: list[dict], steps: int | None, key: str = "lap_time"):
+    """The finished evaluation with the fastest ``key`` (``lap_time``: its lap from
+    the centre line; ``lap_time_median``: its median of 5 offset laps, what a run's
+    best policy is chosen by) among those at or before ``steps``; None when there
+    is none (or ``steps`` is None). The earliest wins a tie."""
+    if steps is None:
+        return None
+    return min(
+        (
+            e
+            for e in evals
+            if e.get("finished") and e["env_steps"] <= steps
+            and math.isfinite(_num(e.get(key)))
+        ),
+        key=lambda e: _num(e[key]),
+        default=None,
+    )  # fmt: skip
+
+
+def best_by(evals: list[dict], steps: int | None, key: str = "lap_time") -> float:
+    """:func:`best_eval_by`'s ``key``, NaN when there is none."""
+    e = best_eval_by(evals, steps, key)
+    return math.nan if e is None else _num(e[key])
+
+
+def long_summary(run_dir: Path) -> dict:
+    """One long run: `run_summary` plus ``by``, milestone -> ``{"at": env steps it
+    was reached at, "lap": best lap, "median": best median of 5 offset laps}`` for
+    each of :data:`LONG_MILESTONES` (None where not reached yet), and the best
+    median so far (``best_median``) with its env steps."""
+    evals, rows = _evals(run_dir), _metrics(run_dir)
+    r = run_summary(run_dir)
+    by = {}
+    for m in LONG_MILESTONES:
+        at = reached_at(rows, m)
+        by[m] = None if at is None else dict(
+            at=at, lap=best_by(evals, at), median=best_by(evals, at, MEDIAN)
+        )  # fmt: skip
+    med = best_eval_by(evals, r["env_steps"], MEDIAN)
+    r.update(
+        evals=evals,
+        by=by,
+        best_median=math.nan if med is None else med["lap_time_median"],
+        best_median_steps=None if med is None else med["env_steps"],
+    )
+    return r
+
+
+def _lap_pair(lap: float, median: float) -> str:
+    return "-" if not math.isfinite(lap) else f"{lap:.2f} ({_fmt(median)})"
+
+
+def long_table(runs: list[dict]) -> list[str]:
+    """Per long run: its best deterministic lap (and best median of 5 offset laps)
+    by each milestone it reached, the best so far and the change since 100 M, and
+    its best policy re-driven now (``best_robust``)."""
+    heads = [f"by {m / 1e6:.0f} M" for m in LONG_MILESTONES]
+    lines = [
+        "| car | seed | env steps | "
+        + " | ".join(heads)
+        + " | best det. lap so far (at) | best median so far (at) | since 100 M [s] | "
+        "best policy's median of 5 offset laps now [s] (finished) | machine |",
+        "|" + " --- |" * (len(heads) + 8),
+    ]
+    for r in runs:
+        cells = [
+            _lap_pair(v["lap"], v["median"]) if v else "-" for v in r["by"].values()
+        ]
+        first = r["by"][LONG_MILESTONES[0]]
+        gain = (
+            (r["best_lap"] - first["lap"], r["best_median"] - first["median"])
+            if first
+            else (math.nan, math.nan)
+        )
+        robust = r.get("best_robust") or {}
+        count = len(robust.get("laps", ()))
+        done = round(_num(robust.get("finish_rate")) * count) if count else None
+        lines.append(
+            f"| {r['car']} | {r['seed']} | "
+            f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
+            + " | ".join(cells)
+            + f" | {_fmt(r['best_lap'])} ({_millions(r['best_lap_steps'])}) | "
+            f"{_fmt(r['best_median'])} ({_millions(r['best_median_steps'])}) | "
+            f"{_fmt(gain[0], '+.2f')} ({_fmt(gain[1], '+.2f')}) | "
+            f"{_fmt(_num(robust.get('lap_time_median')))} "
+            f"({'-' if done is None else f'{done}/{count}'}) | {r['machine']} |"
+        )
+    return lines
+
+
+def long_order_lines(runs: list[dict]) -> list[str]:
+    """Whether the order of the active and the passive car changes with budget: at
+    each milestone both runs reached, and at the furthest env step both reached,
+    the active car's best deterministic lap minus the passive car's (negative:
+    active faster). Provisional until both runs are complete."""
+    cars = {r["car"]: r for r in runs if r["seed"] == LONG_SEED}
+    if not all(c in cars for c in LONG_CARS):
+        return ["The order of the cars: waits for both long runs."]
+    a, p = (cars[c] for c in LONG_CARS)
+
+    def diff(lap_a, lap_p):
+        if not (math.isfinite(lap_a) and math.isfinite(lap_p)):
+            return "not both lapped"
+        d = lap_a - lap_p
+        who = "active" if d < 0 else "passive" if d > 0 else "neither"
+        return f"{d:+.2f} s ({who} faster)"
+
+    def line(label, ba, bp):
+        return (
+            f"- {label}: active - passive best det. lap "
+            f"{diff(ba['lap'], bp['lap'])}; best median of 5 offset laps "
+            f"{diff(ba['median'], bp['median'])}"
+        )
+
+    lines = [
+        line(f"by {m / 1e6:.0f} M", a["by"][m], p["by"][m])
+        for m in LONG_MILESTONES
+        if a["by"][m] and p["by"][m]
+    ]
+    both = min(a["env_steps"], p["env_steps"])
+    ba, bp = (
+        dict(lap=best_by(r["evals"], both), median=best_by(r["evals"], both, MEDIAN))
+        for r in (a, p)
+    )
+    lines.append(
+        line(f"by {both / 1e6:.1f} M (the furthest both have reached)", ba, bp)
+    )
+    final = all(r["env_steps"] >= r["budget"] for r in (a, p))
+    state = "final (both runs complete)" if final else "provisional (runs training)"
+    return [f"The order of the cars, {state}:", "", *lines]
+
+
+def summarize_long(figure: Path | None = LONG_FIGURE) -> str:
+    """The long runs' part of RESULTS.md §5: their table, the order of the cars
+    against budget and, with ``figure``, their learning curves with each car's QSS
+    and classical-controller laps. Re-drives each run's best policy when its
+    cached lap is missing or stale (`policy_lap`)."""
+    from a4wd_jax.cars import KINDS
+
+    base = RESULTS / "long"
+    dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
+    if not dirs:
+        return "No long run is committed yet."
+    runs = []
+    for d in dirs:
+        r = long_summary(d)
+        best = policy_lap(d, "best")
+        r.update(
+            dir=d,
+            machine=chunk_machines(d),
+            best_robust=best and best.get("evaluation"),
+        )
+        runs.append(r)
+    runs.sort(key=lambda r: (KINDS.index(r["car"]), r["seed"]))
+    lines = [
+        "Best deterministic lap [s] from the centre line (in brackets: the best median "
+        "of 5 offset laps, what a run's best policy is chosen by) among the "
+        "training-time evaluations up to each milestone; a milestone is the first "
+        "iteration at or past it, so `by 100 M` is the `campaign2` run's own result. "
+        "`since 100 M`: best so far minus best by 100 M.",
+        "",
+        *long_table(runs),
+        "",
+        *long_order_lines(runs),
+    ]
+    if figure is not None:
+        from a4wd_jax.report import fig_seed_curves
+
+        bands = seed_bands({r["car"]: [r["dir"]] for r in runs})
+        fig_seed_curves(
+            bands,
+            figure,
+            reference_laps([r["car"] for r in runs]),
+            title="one run per car (seed 0): each deterministic evaluation's lap from "
+            "the centre line (dots; the line breaks where a lap did not finish)",
+            marks={"end of campaign2 (100 M)": CAMPAIGN2_BUDGET},
+        )
+        rel = os.path.relpath(figure, REPO / "experiments")
+        lines += ["", f"![the long runs' deterministic laps against env steps]({rel})"]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------
 # The levers stage's summary (RESULTS.md §4)
 
 TORQUES = ("FL", "FR", "RL", "RR")
@@ -1534,6 +1733,7 @@ BEGIN, END = "<!-- select:begin -->", "<!-- select:end -->"
 CAMPAIGN_BEGIN, CAMPAIGN_END = "<!-- campaign:begin -->", "<!-- campaign:end -->"
 CAMPAIGN2_BEGIN = "<!-- campaign2:begin -->"
 CAMPAIGN2_END = "<!-- campaign2:end -->"
+LONG_BEGIN, LONG_END = "<!-- long:begin -->", "<!-- long:end -->"
 
 
 def write_results(table: str, begin: str = BEGIN, end: str = END) -> None:
@@ -1600,11 +1800,14 @@ def main(argv=None) -> int:
         print(levers)
         campaign2 = summarize_campaign2(CAMPAIGN2_FIGURE if args.write else None)
         print(campaign2)
+        long = summarize_long(LONG_FIGURE if args.write else None)
+        print(long)
         if args.write:
             write_results(table)
             write_results(campaign, CAMPAIGN_BEGIN, CAMPAIGN_END)
             write_results(levers, LEVERS_BEGIN, LEVERS_END)
             write_results(campaign2, CAMPAIGN2_BEGIN, CAMPAIGN2_END)
+            write_results(long, LONG_BEGIN, LONG_END)
         return 0
     if args.stage == "select":
         runs = select_runs(args.budget or 20_000_000)

@@ -180,3 +180,34 @@ def test_a_run_stands_for_its_own_lap_then_the_committed_best_lap(tmp_path):
     assert report._latest_lap(run) == run / "evaluation" / "best" / "lap_0.npz"
     shutil.copy(lap / "lap_0.npz", run / "evaluation" / "lap_0.npz")
     assert report._latest_lap(run) == run / "evaluation" / "lap_0.npz"
+
+
+def test_seed_curves_draw_references_marks_and_a_given_title(tmp_path, monkeypatch):
+    """One run per car (the long runs' figure): its own laps as the line, broken
+    where a lap did not finish; the car's reference laps as horizontal lines; a
+    mark as a vertical line on both panels; the title given."""
+    drawn = []
+    monkeypatch.setattr(report, "_save", lambda fig, path: drawn.append(fig) or path)
+    steps = [1.0, 2.0, 3.0]
+    band = {
+        "lap_time": analysis.seed_band([(steps, [90.0, np.inf, 88.0])]),
+        "distance": analysis.seed_band([(steps, [3900.0, 1200.0, 3900.0])]),
+    }
+    report.fig_seed_curves(
+        {"active": band},
+        tmp_path / "f.png",
+        {"active": {"QSS": 73.75}},
+        title="one run per car",
+        marks={"resumed": 2.5},
+    )
+    ax_t, ax_d = drawn[0].axes
+    assert ax_t.get_title() == "one run per car"
+    lines = {ln.get_label(): ln for ln in ax_t.get_lines()}
+    np.testing.assert_array_equal(
+        lines["active (1 seed)"].get_ydata(), [90, np.nan, 88]
+    )
+    assert list(lines["active QSS"].get_ydata()) == [73.75, 73.75]
+    for ax in (ax_t, ax_d):
+        assert [2.5, 2.5] in [list(ln.get_xdata()) for ln in ax.get_lines()]
+    assert "resumed" in [t.get_text() for t in ax_t.texts]
+    report.plt.close(drawn[0])

@@ -628,3 +628,99 @@ def test_the_long_stage_skips_a_run_whose_start_is_not_complete(
     out = capsys.readouterr().out
     assert out.count("not started:") == 2
     assert not (tmp_path / "runs" / "long").exists()
+
+
+def _long_run(study, folder, car, steps, evals, budget=500_000_000):
+    """A made-up long run: one metrics row per env step count in ``steps``;
+    ``evals``: (env steps, centre-line lap or None, median of 5 offset laps)."""
+    rows = [
+        dict(
+            iteration=i, env_steps=s, laps_explored=0, lap_time_explored_best="nan",
+            env_steps_per_s=1e6, wall_time=i * 70.0,
+        )
+        for i, s in enumerate(steps, start=1)
+    ]  # fmt: skip
+    evals = [
+        dict(
+            env_steps=s, finished=lap is not None, lap_time=lap, lap_time_median=med,
+            distance=3900.0 if lap else 1000.0,
+        )
+        for s, lap, med in evals
+    ]  # fmt: skip
+    config = {"car": car, "seed": 0, "total_steps": budget}
+    _write_run(folder, rows, evals, config)
+    r = study.long_summary(folder)
+    r.update(machine="-", best_robust=None)
+    return r
+
+
+M = 1_000_000
+
+
+def test_long_runs_best_lap_by_milestone_and_the_cars_order_by_hand(study, tmp_path):
+    """A milestone counts the evaluations up to the run's first iteration at or past
+    it (where a budget of that size ends); the order of the cars compares the
+    milestones both reached and the furthest env step both reached."""
+    active = _long_run(
+        study, tmp_path / "a", "active", [70 * M, 140 * M, 210 * M, 280 * M],
+        [(70 * M, None, None), (140 * M, 90.0, 91.0), (210 * M, 88.0, 89.5),
+         (280 * M, 88.5, 88.0)],
+    )  # fmt: skip
+    passive = _long_run(
+        study, tmp_path / "p", "passive", [100 * M, 200 * M],
+        [(100 * M, 86.0, 86.5), (200 * M, 87.0, 86.0)],
+    )  # fmt: skip
+    assert active["by"][100 * M] == dict(at=140 * M, lap=90.0, median=91.0)
+    assert active["by"][200 * M] == dict(at=210 * M, lap=88.0, median=89.5)
+    assert active["by"][300 * M] is None  # 280 M: not reached
+    assert passive["by"][200 * M] == dict(at=200 * M, lap=86.0, median=86.0)
+    assert (active["best_median"], active["best_median_steps"]) == (88.0, 280 * M)
+
+    lines = study.long_table([active, passive])
+    assert lines[2] == (
+        "| active | 0 | 280.0 / 500 M | 90.00 (91.00) | 88.00 (89.50) | - | - | - | "
+        "88.00 (210.0 M) | 88.00 (280.0 M) | -2.00 (-3.00) | - (-) | - |"
+    )
+    assert lines[3] == (
+        "| passive | 0 | 200.0 / 500 M | 86.00 (86.50) | 86.00 (86.00) | - | - | - | "
+        "86.00 (100.0 M) | 86.00 (200.0 M) | +0.00 (-0.50) | - (-) | - |"
+    )
+    order = study.long_order_lines([passive, active])
+    assert order == [
+        "The order of the cars, provisional (runs training):",
+        "",
+        "- by 100 M: active - passive best det. lap +4.00 s (passive faster); "
+        "best median of 5 offset laps +4.50 s (passive faster)",
+        "- by 200 M: active - passive best det. lap +2.00 s (passive faster); "
+        "best median of 5 offset laps +3.50 s (passive faster)",
+        # by 200 M of env steps the active car had only its 140 M evaluation (90.0,
+        # 91.0); the passive car both of its own (86.0 and 86.0)
+        "- by 200.0 M (the furthest both have reached): active - passive best det. "
+        "lap +4.00 s (passive faster); best median of 5 offset laps +5.00 s "
+        "(passive faster)",
+    ]
+    assert study.long_order_lines([active]) == [
+        "The order of the cars: waits for both long runs."
+    ]
+
+
+def test_the_cars_order_is_final_only_when_both_long_runs_are_complete(study, tmp_path):
+    active = _long_run(
+        study, tmp_path / "a", "active", [250 * M, 500 * M],
+        [(250 * M, None, None), (500 * M, 84.0, 84.5)], budget=500 * M,
+    )  # fmt: skip
+    passive = _long_run(
+        study, tmp_path / "p", "passive", [250 * M, 500 * M],
+        [(250 * M, 85.0, 85.5), (500 * M, 84.5, 85.0)], budget=500 * M,
+    )  # fmt: skip
+    order = study.long_order_lines([active, passive])
+    assert order[0] == "The order of the cars, final (both runs complete):"
+    assert order[2] == (
+        "- by 100 M: active - passive best det. lap not both lapped; best median of 5 "
+        "offset laps not both lapped"
+    )
+    assert order[-1] == (
+        "- by 500.0 M (the furthest both have reached): active - passive best det. "
+        "lap -0.50 s (active faster); best median of 5 offset laps -0.50 s (active "
+        "faster)"
+    )
