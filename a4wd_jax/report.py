@@ -526,9 +526,9 @@ def fig_seed_curves(
         for ax in (ax_t, ax_d):
             ax.axvline(steps, color="0.4", lw=0.8, ls="--")
         ax_t.annotate(
-            label, (steps, 0.0), xycoords=("data", "axes fraction"),
-            xytext=(-3, 4), textcoords="offset points", fontsize=8, color="0.3",
-            ha="right",
+            label, (steps, 0.5), xycoords=("data", "axes fraction"),
+            xytext=(-3, 0), textcoords="offset points", fontsize=8, color="0.3",
+            ha="right", va="center", bbox=dict(fc="white", ec="none", alpha=0.8),
         )  # fmt: skip
     ax_t.set_ylabel("deterministic lap time [s]")
     default = (

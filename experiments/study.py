@@ -772,17 +772,13 @@ def campaign_runs_table(runs: list[dict]) -> list[str]:
     ]
     for r in runs:
         now = r["best_now"]
-        robust = r.get("best_robust") or {}
-        median = _num(robust.get("lap_time_median"))
-        count = len(robust.get("laps", ()))
-        done = round(_num(robust.get("finish_rate")) * count) if count else None
         lines.append(
             f"| {r['car']} | {r['seed']} | {r['skid_factor']:g} | "
             f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
             f"{_fmt(r['wall_minutes'], '.0f')} | {_fmt(r['best_lap'])} | "
             f"{_millions(r['best_lap_steps'])} | "
             f"{_fmt(now['lap_time']) if now and now['finished'] else '-'} | "
-            f"{_fmt(median)} ({'-' if done is None else f'{done}/{count}'}) | "
+            f"{_robust_cell(r.get('best_robust'))} | "
             f"{_fmt(r['final_lap'])} | {_fmt(r['max_distance'], '.0f')} | "
             f"{_at(r['first_sampled_steps'], r['first_sampled_minutes'])} | "
             f"{_at(r['first_det_steps'], r['first_det_minutes'])} | {r['machine']} |"
@@ -1432,7 +1428,10 @@ def summarize_campaign2(figure: Path | None = CAMPAIGN2_FIGURE) -> str:
 # The long runs' summary (RESULTS.md §5, stage ``long``)
 
 LONG_FIGURE = REPO / "docs" / "results" / "long_learning_curves.png"
-MEDIAN = "lap_time_median"  # an evaluation's median of 5 offset laps
+LAP_KEY = "lap_time"  # an evaluation's lap from the centre line (when finished)
+# Its median of 5 offset laps (finite when most finished): what a run's best policy
+# is chosen by (`a4wd_jax.train.evaluation_step`).
+MEDIAN_KEY = "lap_time_median"
 LONG_MILESTONES = (100_000_000, 200_000_000, 300_000_000, 400_000_000, 500_000_000)
 
 
@@ -1445,56 +1444,82 @@ def reached_at(rows: list[dict], milestone: int) -> int | None:
     )
 
 
-def best_eval_by(evals: list[dict], steps: int | None, key: str = "lap_time"):
-    """The finished evaluation with the fastest ``key`` (``lap_time``: its lap from
-    the centre line; ``lap_time_median``: its median of 5 offset laps, what a run's
-    best policy is chosen by) among those at or before ``steps``; None when there
-    is none (or ``steps`` is None). The earliest wins a tie."""
-    if steps is None:
-        return None
-    return min(
-        (
-            e
-            for e in evals
-            if e.get("finished") and e["env_steps"] <= steps
-            and math.isfinite(_num(e.get(key)))
-        ),
-        key=lambda e: _num(e[key]),
-        default=None,
-    )  # fmt: skip
+def best_eval_by(evals: list[dict], steps: int | float | None, key: str = LAP_KEY):
+    """The evaluation with the fastest ``key`` among those at or before ``steps``
+    (the earliest on a tie), None when there is none (or ``steps`` is None).
+
+    ``LAP_KEY`` counts finished laps only; ``MEDIAN_KEY`` counts every finite
+    median, as training does when it keeps its best policy (an evaluation whose
+    centre-line lap failed may still have the best median).
+    """
+
+    def counts(e):
+        if steps is None or e["env_steps"] > steps:
+            return False
+        if key == LAP_KEY and not e.get("finished"):
+            return False
+        return math.isfinite(_num(e.get(key)))
+
+    return min(filter(counts, evals), key=lambda e: _num(e[key]), default=None)
 
 
-def best_by(evals: list[dict], steps: int | None, key: str = "lap_time") -> float:
-    """:func:`best_eval_by`'s ``key``, NaN when there is none."""
+def best_by(evals: list[dict], steps: int | float | None, key: str = LAP_KEY) -> float:
+    """:func:`best_eval_by`'s value of ``key``, NaN when there is none."""
     e = best_eval_by(evals, steps, key)
     return math.nan if e is None else _num(e[key])
 
 
+def _best_pair(evals: list[dict], steps) -> dict:
+    """{"lap": best lap, "median": best median} up to ``steps``, each on its own
+    (they may come from different evaluations)."""
+    return dict(lap=best_by(evals, steps), median=best_by(evals, steps, MEDIAN_KEY))
+
+
 def long_summary(run_dir: Path) -> dict:
     """One long run: `run_summary` plus ``by``, milestone -> ``{"at": env steps it
-    was reached at, "lap": best lap, "median": best median of 5 offset laps}`` for
-    each of :data:`LONG_MILESTONES` (None where not reached yet), and the best
-    median so far (``best_median``) with its env steps."""
+    was reached at, "lap": best lap, "median": best median}`` for each of
+    :data:`LONG_MILESTONES` (None where not reached yet), and ``so_far``: the best
+    lap and the best median of the whole run with their env steps.
+
+    Raises:
+      ValueError: the run's metrics.csv records no iteration.
+    """
     evals, rows = _evals(run_dir), _metrics(run_dir)
+    if not rows:
+        raise ValueError(f"{run_dir / rundir.METRICS}: no iteration recorded")
     r = run_summary(run_dir)
     by = {}
     for m in LONG_MILESTONES:
         at = reached_at(rows, m)
-        by[m] = None if at is None else dict(
-            at=at, lap=best_by(evals, at), median=best_by(evals, at, MEDIAN)
-        )  # fmt: skip
-    med = best_eval_by(evals, r["env_steps"], MEDIAN)
-    r.update(
-        evals=evals,
-        by=by,
-        best_median=math.nan if med is None else med["lap_time_median"],
-        best_median_steps=None if med is None else med["env_steps"],
+        by[m] = None if at is None else dict(at=at, **_best_pair(evals, at))
+    lap, med = (best_eval_by(evals, math.inf, k) for k in (LAP_KEY, MEDIAN_KEY))
+    so_far = dict(
+        lap=math.nan if lap is None else _num(lap[LAP_KEY]),
+        lap_steps=None if lap is None else lap["env_steps"],
+        median=math.nan if med is None else _num(med[MEDIAN_KEY]),
+        median_steps=None if med is None else med["env_steps"],
     )
+    r.update(evals=evals, by=by, so_far=so_far)
     return r
 
 
 def _lap_pair(lap: float, median: float) -> str:
-    return "-" if not math.isfinite(lap) else f"{lap:.2f} ({_fmt(median)})"
+    """'85.05 (85.17)': a best lap and (a best median); '-' for neither."""
+    if not (math.isfinite(lap) or math.isfinite(median)):
+        return "-"
+    return f"{_fmt(lap)} ({_fmt(median)})"
+
+
+def _robust_cell(robust: dict | None) -> str:
+    """'85.10 (5/5)': a re-driven policy's median of its offset laps (finished of
+    all)."""
+    robust = robust or {}
+    count = len(robust.get("laps", ()))
+    done = round(_num(robust.get("finish_rate")) * count) if count else None
+    return (
+        f"{_fmt(_num(robust.get(MEDIAN_KEY)))} "
+        f"({'-' if done is None else f'{done}/{count}'})"
+    )
 
 
 def long_table(runs: list[dict]) -> list[str]:
@@ -1513,65 +1538,66 @@ def long_table(runs: list[dict]) -> list[str]:
         cells = [
             _lap_pair(v["lap"], v["median"]) if v else "-" for v in r["by"].values()
         ]
-        first = r["by"][LONG_MILESTONES[0]]
-        gain = (
-            (r["best_lap"] - first["lap"], r["best_median"] - first["median"])
-            if first
-            else (math.nan, math.nan)
-        )
-        robust = r.get("best_robust") or {}
-        count = len(robust.get("laps", ()))
-        done = round(_num(robust.get("finish_rate")) * count) if count else None
+        first, now = r["by"][LONG_MILESTONES[0]], r["so_far"]
+        gain = [now[k] - first[k] if first else math.nan for k in ("lap", "median")]
         lines.append(
             f"| {r['car']} | {r['seed']} | "
             f"{r['env_steps'] / 1e6:.1f} / {r['budget'] / 1e6:.0f} M | "
             + " | ".join(cells)
-            + f" | {_fmt(r['best_lap'])} ({_millions(r['best_lap_steps'])}) | "
-            f"{_fmt(r['best_median'])} ({_millions(r['best_median_steps'])}) | "
+            + f" | {_fmt(now['lap'])} ({_millions(now['lap_steps'])}) | "
+            f"{_fmt(now['median'])} ({_millions(now['median_steps'])}) | "
             f"{_fmt(gain[0], '+.2f')} ({_fmt(gain[1], '+.2f')}) | "
-            f"{_fmt(_num(robust.get('lap_time_median')))} "
-            f"({'-' if done is None else f'{done}/{count}'}) | {r['machine']} |"
+            f"{_robust_cell(r.get('best_robust'))} | {r['machine']} |"
         )
     return lines
 
 
+def _lap_diff(lap_a: float, lap_p: float) -> str:
+    """'+3.31 s (passive faster)': the active car's lap minus the passive car's."""
+    if not (math.isfinite(lap_a) and math.isfinite(lap_p)):
+        return "not both lapped"
+    d = lap_a - lap_p
+    who = "active" if d < 0 else "passive" if d > 0 else "neither"
+    return f"{d:+.2f} s ({who} faster)"
+
+
+def _order_line(label: str, best_a: dict, best_p: dict) -> str:
+    """One line of :func:`long_order_lines` (``best_*``: `_best_pair`)."""
+    return (
+        f"- {label}: active - passive best det. lap "
+        f"{_lap_diff(best_a['lap'], best_p['lap'])}; best median of 5 offset laps "
+        f"{_lap_diff(best_a['median'], best_p['median'])}"
+    )
+
+
 def long_order_lines(runs: list[dict]) -> list[str]:
     """Whether the order of the active and the passive car changes with budget: at
-    each milestone both runs reached, and at the furthest env step both reached,
-    the active car's best deterministic lap minus the passive car's (negative:
-    active faster). Provisional until both runs are complete."""
+    each milestone both runs reached (each at its own first iteration past it,
+    named when the two differ) and at the furthest env step both reached (left out
+    where a milestone line says the same), the active car's best deterministic lap
+    minus the passive car's (negative: active faster). Provisional until both
+    runs are complete."""
     cars = {r["car"]: r for r in runs if r["seed"] == LONG_SEED}
     if not all(c in cars for c in LONG_CARS):
         return ["The order of the cars: waits for both long runs."]
     a, p = (cars[c] for c in LONG_CARS)
-
-    def diff(lap_a, lap_p):
-        if not (math.isfinite(lap_a) and math.isfinite(lap_p)):
-            return "not both lapped"
-        d = lap_a - lap_p
-        who = "active" if d < 0 else "passive" if d > 0 else "neither"
-        return f"{d:+.2f} s ({who} faster)"
-
-    def line(label, ba, bp):
-        return (
-            f"- {label}: active - passive best det. lap "
-            f"{diff(ba['lap'], bp['lap'])}; best median of 5 offset laps "
-            f"{diff(ba['median'], bp['median'])}"
-        )
-
-    lines = [
-        line(f"by {m / 1e6:.0f} M", a["by"][m], p["by"][m])
-        for m in LONG_MILESTONES
-        if a["by"][m] and p["by"][m]
-    ]
     both = min(a["env_steps"], p["env_steps"])
-    ba, bp = (
-        dict(lap=best_by(r["evals"], both), median=best_by(r["evals"], both, MEDIAN))
-        for r in (a, p)
-    )
-    lines.append(
-        line(f"by {both / 1e6:.1f} M (the furthest both have reached)", ba, bp)
-    )
+    lines, said = [], False
+    for m in LONG_MILESTONES:
+        ba, bp = a["by"][m], p["by"][m]
+        if not (ba and bp):
+            continue
+        label = f"by {m / 1e6:.0f} M"
+        if ba["at"] != bp["at"]:
+            label += (
+                f" (active at {_millions(ba['at'])}, passive at {_millions(bp['at'])})"
+            )
+        lines.append(_order_line(label, ba, bp))
+        said = said or ba["at"] == bp["at"] == both
+    if not said:
+        furthest = (_best_pair(r["evals"], both) for r in (a, p))
+        label = f"by {both / 1e6:.1f} M (the furthest both have reached)"
+        lines.append(_order_line(label, *furthest))
     final = all(r["env_steps"] >= r["budget"] for r in (a, p))
     state = "final (both runs complete)" if final else "provisional (runs training)"
     return [f"The order of the cars, {state}:", "", *lines]
@@ -1600,11 +1626,12 @@ def summarize_long(figure: Path | None = LONG_FIGURE) -> str:
         runs.append(r)
     runs.sort(key=lambda r: (KINDS.index(r["car"]), r["seed"]))
     lines = [
-        "Best deterministic lap [s] from the centre line (in brackets: the best median "
-        "of 5 offset laps, what a run's best policy is chosen by) among the "
-        "training-time evaluations up to each milestone; a milestone is the first "
-        "iteration at or past it, so `by 100 M` is the `campaign2` run's own result. "
-        "`since 100 M`: best so far minus best by 100 M.",
+        "Best deterministic lap [s] from the centre line and, in brackets, the best "
+        "median of 5 offset laps (what training keeps a run's best policy by), each "
+        "the best on its own (they may come from different evaluations) among the "
+        "training-time evaluations up to each milestone; a milestone is the run's "
+        "first iteration at or past it, so `by 100 M` is the `campaign2` run's own "
+        "result. `since 100 M`: best so far minus best by 100 M.",
         "",
         *long_table(runs),
         "",
@@ -1619,7 +1646,8 @@ def summarize_long(figure: Path | None = LONG_FIGURE) -> str:
             figure,
             reference_laps([r["car"] for r in runs]),
             title="one run per car (seed 0): each deterministic evaluation's lap from "
-            "the centre line (dots; the line breaks where a lap did not finish)",
+            "the centre line (dots; the line breaks where a lap did not finish);\n"
+            "the best policy is kept by the median of 5 offset laps (not drawn)",
             marks={"end of campaign2 (100 M)": CAMPAIGN2_BUDGET},
         )
         rel = os.path.relpath(figure, REPO / "experiments")

@@ -674,7 +674,9 @@ def test_long_runs_best_lap_by_milestone_and_the_cars_order_by_hand(study, tmp_p
     assert active["by"][200 * M] == dict(at=210 * M, lap=88.0, median=89.5)
     assert active["by"][300 * M] is None  # 280 M: not reached
     assert passive["by"][200 * M] == dict(at=200 * M, lap=86.0, median=86.0)
-    assert (active["best_median"], active["best_median_steps"]) == (88.0, 280 * M)
+    assert active["so_far"] == dict(
+        lap=88.0, lap_steps=210 * M, median=88.0, median_steps=280 * M
+    )
 
     lines = study.long_table([active, passive])
     assert lines[2] == (
@@ -689,9 +691,11 @@ def test_long_runs_best_lap_by_milestone_and_the_cars_order_by_hand(study, tmp_p
     assert order == [
         "The order of the cars, provisional (runs training):",
         "",
-        "- by 100 M: active - passive best det. lap +4.00 s (passive faster); "
+        "- by 100 M (active at 140.0 M, passive at 100.0 M): active - passive best "
+        "det. lap +4.00 s (passive faster); "
         "best median of 5 offset laps +4.50 s (passive faster)",
-        "- by 200 M: active - passive best det. lap +2.00 s (passive faster); "
+        "- by 200 M (active at 210.0 M, passive at 200.0 M): active - passive best "
+        "det. lap +2.00 s (passive faster); "
         "best median of 5 offset laps +3.50 s (passive faster)",
         # by 200 M of env steps the active car had only its 140 M evaluation (90.0,
         # 91.0); the passive car both of its own (86.0 and 86.0)
@@ -719,8 +723,33 @@ def test_the_cars_order_is_final_only_when_both_long_runs_are_complete(study, tm
         "- by 100 M: active - passive best det. lap not both lapped; best median of 5 "
         "offset laps not both lapped"
     )
+    # by 300, 400 and 500 M both runs stand at 500 M, the furthest both reached:
+    # said once, as the 500 M milestone (two header lines and five milestones).
+    assert len(order) == 2 + 5
     assert order[-1] == (
-        "- by 500.0 M (the furthest both have reached): active - passive best det. "
-        "lap -0.50 s (active faster); best median of 5 offset laps -0.50 s (active "
-        "faster)"
+        "- by 500 M: active - passive best det. lap -0.50 s (active faster); best "
+        "median of 5 offset laps -0.50 s (active faster)"
     )
+    passive = _long_run(
+        study, tmp_path / "p2", "passive", [250 * M, 450 * M],
+        [(250 * M, 85.0, 85.5)], budget=500 * M,
+    )  # fmt: skip
+    order = study.long_order_lines([active, passive])  # one of two complete
+    assert order[0] == "The order of the cars, provisional (runs training):"
+
+
+def test_best_lap_and_best_median_follow_trainings_own_rules(study):
+    """A centre-line lap counts only when finished; a median counts whenever it is
+    finite, as when training keeps its best policy (`train.evaluation_step`), even
+    if the centre-line lap failed; the earliest wins a tie."""
+    evals = [
+        dict(env_steps=1, finished=True, lap_time=90.0, lap_time_median=None),
+        dict(env_steps=2, finished=False, lap_time=70.0, lap_time_median=80.0),
+        dict(env_steps=3, finished=True, lap_time=86.0, lap_time_median=86.0),
+        dict(env_steps=4, finished=True, lap_time=86.0, lap_time_median=float("nan")),
+    ]
+    assert study.best_eval_by(evals, 4)["env_steps"] == 3  # 70.0 did not finish
+    assert study.best_eval_by(evals, 4, study.MEDIAN_KEY)["env_steps"] == 2
+    assert math.isnan(study.best_by(evals, 1, study.MEDIAN_KEY))  # none up to step 1
+    assert study.best_by(evals, 2) == 90.0
+    assert study.best_eval_by(evals, None) is None
