@@ -1300,16 +1300,17 @@ def lap_figures(ev: Evidence, out: Path = LAP_FIGURES) -> list[str]:
     return lines
 
 
-def campaign_summaries(stage: str) -> list[dict]:
-    """`run_summary` of every committed run of ``stage`` with its best policy's lap
-    re-driven (`policy_lap`), ordered by car, skid factor and seed."""
+def campaign_summaries(stage: str, summary=run_summary) -> list[dict]:
+    """``summary`` (`run_summary`, or `long_summary`) of every committed run of
+    ``stage`` with its best policy's lap re-driven (`policy_lap`), ordered by car,
+    skid factor and seed."""
     from a4wd_jax.cars import KINDS
 
     base = RESULTS / stage
     dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
     runs = []
     for d in dirs:
-        r = run_summary(d)
+        r = summary(d)
         best = policy_lap(d, "best")
         r.update(
             dir=d,
@@ -1608,23 +1609,9 @@ def summarize_long(figure: Path | None = LONG_FIGURE) -> str:
     against budget and, with ``figure``, their learning curves with each car's QSS
     and classical-controller laps. Re-drives each run's best policy when its
     cached lap is missing or stale (`policy_lap`)."""
-    from a4wd_jax.cars import KINDS
-
-    base = RESULTS / "long"
-    dirs = sorted(p for p in base.glob("*") if p.is_dir()) if base.exists() else []
-    if not dirs:
+    runs = campaign_summaries("long", long_summary)
+    if not runs:
         return "No long run is committed yet."
-    runs = []
-    for d in dirs:
-        r = long_summary(d)
-        best = policy_lap(d, "best")
-        r.update(
-            dir=d,
-            machine=chunk_machines(d),
-            best_robust=best and best.get("evaluation"),
-        )
-        runs.append(r)
-    runs.sort(key=lambda r: (KINDS.index(r["car"]), r["seed"]))
     lines = [
         "Best deterministic lap [s] from the centre line and, in brackets, the best "
         "median of 5 offset laps (what training keeps a run's best policy by), each "
