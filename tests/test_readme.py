@@ -57,3 +57,35 @@ def test_readme_cars_example_runs():
     info, infos = namespace["info"], namespace["infos"]
     assert float(info["speed"]) > 0.0
     assert infos["speed"].shape == (500,)
+
+
+def _campaign2_clause(readme: str) -> str:
+    """The README's sentence on where the campaign again (RESULTS.md §5) stands."""
+    m = re.search(r"\(RESULTS\.md §5; (.*?)\)\.", readme, re.DOTALL)
+    assert m, "README: the clause '(RESULTS.md §5; ...).' on campaign2 is missing"
+    return m.group(1)
+
+
+def test_the_readme_quotes_campaign2_as_results_md_has_it():
+    """The count of complete runs is RESULTS.md §5's (its per-car table), and every
+    lap [s] and ratio the clause quotes is one RESULTS.md holds."""
+    results = (ROOT / "experiments" / "RESULTS.md").read_text(encoding="utf-8")
+    _, rest = results.split("<!-- campaign2:begin -->")
+    section, _ = rest.split("<!-- campaign2:end -->")
+    clause = _campaign2_clause(README.read_text(encoding="utf-8"))
+    done = re.search(r"(\d) of its 9 runs complete", clause)
+    assert done, f"README: no 'N of its 9 runs complete' in {clause!r}"
+    per_car = re.findall(r"^\| \w+ \| (\d) of 3 \|", section, re.MULTILINE)
+    assert len(per_car) == 3 and int(done.group(1)) == sum(map(int, per_car))
+    laps = re.findall(r"(\d+\.\d\d) s\b", clause)
+    assert laps, clause
+    for lap in laps:
+        assert lap in results, f"README quotes {lap} s, which RESULTS.md does not hold"
+    # Each ratio: a quoted lap over a car's QSS lap (§5's comparison table).
+    qss = [
+        float(q) for q in re.findall(r"^\| \w+ \|.*\| (\d\d\.\d\d) \|$", section, re.M)
+    ]
+    assert len(qss) == 3, "RESULTS.md §5: the comparison table's QSS column"
+    ratios = {f"{float(lap) / q:.3f}" for lap in laps for q in qss}
+    for ratio in re.findall(r"(\d\.\d{3}) x", clause):
+        assert ratio in ratios, f"README's {ratio} x is no quoted lap over a QSS lap"
