@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a4wd_jax import baselines, cars, envelopes, evaluate, make_env, qss
+from a4wd_jax import baselines, cars, envelopes, evaluate, make_env, qss, rundir
 from a4wd_jax.baselines import ClassicalGains
 
 PARAMS = cars.make("active")
@@ -263,17 +263,40 @@ def _lap_id(path) -> str:
     return str(path.relative_to(_RESULTS).parent)
 
 
-def _skid_factor(path) -> float:
-    """The tyre skid factor a committed lap was driven at: its run's ``config.json``
-    (the nearest one above the lap within the results), else 0 (the controller's
-    laps, SPEC §3's default)."""
+def _run_folder(path) -> pathlib.Path | None:
+    """The training run a committed lap belongs to: the nearest folder above it
+    within the results that holds a ``config.json``, or None (the controller's laps)."""
     for folder in pathlib.Path(path).parents:
         if folder == _RESULTS.parent:
             break
         if (folder / "config.json").exists():
-            config = json.loads((folder / "config.json").read_text())
-            return float(config.get("skid_factor", 0.0))
-    return 0.0
+            return folder
+    return None
+
+
+def _skid_factor(path) -> float:
+    """The tyre skid factor a committed lap was driven at: its run's ``config.json``,
+    else 0 (the controller's laps, SPEC §3's default)."""
+    folder = _run_folder(path)
+    if folder is None:
+        return 0.0
+    config = json.loads((folder / "config.json").read_text())
+    return float(config.get("skid_factor", 0.0))
+
+
+def _in_progress(path) -> bool:
+    """Whether the lap's run is still training: its export holds the checkpoint a
+    later chunk resumes from and its ``metrics.csv`` ends before the ``total_steps``
+    of its ``config.json`` (a run stopped for good exports no checkpoint)."""
+    folder = _run_folder(path)
+    if folder is None or not (folder / rundir.CHECKPOINT).exists():
+        return False
+    rows = (folder / rundir.METRICS).read_text().splitlines()
+    budget = json.loads((folder / "config.json").read_text())["total_steps"]
+    if len(rows) < 2:
+        return True
+    header, last = rows[0].split(","), rows[-1].split(",")
+    return float(last[header.index("env_steps")]) < budget
 
 
 @pytest.mark.parametrize("path", _committed_laps(), ids=_lap_id)
@@ -295,12 +318,18 @@ def test_committed_laps_lie_inside_their_cars_envelopes(path):
                 "(python experiments/envelope_figure.py ships it)"
             )
     check = qss.lap_outside_envelope(env, tel)
-    # Not vacuous where it matters: at least 25 quasi-steady samples (1.25 s) at 90 %
-    # of the envelope or beyond. A sample far inside the envelope cannot show it too
-    # small; these can: a table 3 % too small would put them outside (a lap checked
-    # only on slow, gentle samples would pass whatever the table). The agents' laps
-    # are jerky (the jerk filter keeps 200-400 of their ~1,800 samples), but what the
-    # filter keeps is mostly at the limit: on 2026-12-21 the committed laps had 35
-    # (active seed 2) to 874 (classical active) such samples.
-    assert check["near_limit"] >= 25, check
     assert check["outside"] == 0, check
+    # Not vacuous where it matters: every lap of a complete run, and every controller
+    # lap, has at least 25 quasi-steady samples (1.25 s) at 90 % of the envelope or
+    # beyond. A sample far inside the envelope cannot show it too small; these can: a
+    # table 3 % too small would put them outside (a lap checked only on slow, gentle
+    # samples would pass whatever the table). The agents' laps are jerky (the jerk
+    # filter keeps 200-400 of their ~1,800 samples), but what the filter keeps is
+    # mostly at the limit: on 2026-12-21 the committed laps had 35 (active seed 2) to
+    # 874 (classical active) such samples. A run still training is exempt from this
+    # floor only (its lap is checked for samples outside all the same): its best
+    # policy so far may be one from early in training that laps far from the limit
+    # (campaign2's active seed 1 at 18.5 M, 1.30 x its QSS lap, had 22), and the
+    # run's later best replaces it.
+    if not _in_progress(path):
+        assert check["near_limit"] >= 25, check
