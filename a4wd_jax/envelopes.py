@@ -17,7 +17,10 @@ docs/references.md, "Envelopes and QSS lap".
 
 from __future__ import annotations
 
+import bisect
+import functools
 import hashlib
+import math
 import os
 import pathlib
 import re
@@ -444,6 +447,8 @@ class Envelope:
         ``f`` the chord between columns cut the limits near ``a_y,max`` by up to
         10 % (measured against direct trims; in ``w`` the tables agree with them
         within 2 % there, mostly below)."""
+        if np.ndim(v) == 0 and np.ndim(a_y) == 0:
+            return self._lookup_one(table, float(v), float(a_y))
         v = np.clip(np.asarray(v, float), self.v[0], self.v[-1])
         f = np.clip(np.abs(a_y) / self.lateral_limit(v), 0.0, 1.0)
         w = np.sqrt(1.0 - f * f)
@@ -464,6 +469,25 @@ class Envelope:
         )
         out = (1.0 - np.atleast_1d(t)) * lo + np.atleast_1d(t) * hi
         return out.reshape(np.shape(v)) if np.ndim(v) else float(out[0])
+
+    @functools.cached_property
+    def _w_columns(self) -> np.ndarray:
+        """The lateral columns' ``w = sqrt(1 - f^2)``, increasing (``_lookup``)."""
+        return np.sqrt(1.0 - np.clip(self.fraction, 0.0, 1.0) ** 2)[::-1]
+
+    def _lookup_one(self, table, v: float, a_y: float) -> float:
+        """``_lookup`` at one point, step for step the same float64 arithmetic
+        without the array wrapping (the QSS lap's forward-backward pass asks for
+        some 60,000 single points; ``test_envelopes`` checks it bit for bit)."""
+        v = min(max(v, float(self.v[0])), float(self.v[-1]))
+        f = min(max(abs(a_y) / float(np.interp(v, self.v, self.a_y_max)), 0.0), 1.0)
+        w = math.sqrt(1.0 - f * f)
+        i = min(max(bisect.bisect_right(self.v, v) - 1, 0), len(self.v) - 2)
+        v_i, v_j = float(self.v[i]), float(self.v[i + 1])
+        t = (v - v_i) / (v_j - v_i)
+        lo = float(np.interp(w, self._w_columns, table[i][::-1]))
+        hi = float(np.interp(w, self._w_columns, table[i + 1][::-1]))
+        return (1.0 - t) * lo + t * hi
 
     def drive_limit(self, v, a_y):
         """Largest a_x at (v, a_y), bilinear in (v, a_y / a_y,max(v))."""

@@ -222,3 +222,25 @@ def test_shipped_envelope_is_the_default_table_or_none(monkeypatch):
     )
     odd = cars.make("active", skid_factor=0.7)
     assert envelopes.shipped_envelope("active", odd) is None
+
+
+def test_one_point_lookup_is_the_array_lookup_bit_for_bit():
+    """The QSS pass's single-point path (``Envelope._lookup_one``) against the array
+    path on the same points, bit for bit: inside the grid, below its first and past
+    its last speed, at and beyond the lateral limit, for both signs of a_y; and at
+    the grid's nodes with a_y = 0 the table's own entries (t = 0, f = 0: w = 1)."""
+    env = envelopes.envelope("active")
+    rng = np.random.default_rng(7)
+    v = np.concatenate(
+        [rng.uniform(-5.0, env.v[-1] + 20.0, 400), env.v, [env.v[0], env.v[-1]]]
+    )
+    a_y_max = env.lateral_limit(np.clip(v, env.v[0], env.v[-1]))
+    a_y = a_y_max * rng.uniform(-1.3, 1.3, v.size)
+    a_y[-2:] = [a_y_max[-2], -a_y_max[-1]]  # exactly at the limit: f = 1
+    pairs = ((env.a_x_max, env.drive_limit), (env.a_x_min, env.brake_limit))
+    for table, limit in pairs:
+        many = limit(v, a_y)
+        one = np.array([limit(float(x), float(y)) for x, y in zip(v, a_y, strict=True)])
+        assert many.tobytes() == one.tobytes()
+        nodes = [limit(float(x), 0.0) for x in env.v[:-1]]
+        assert nodes == [float(x) for x in table[:-1, 0]]
