@@ -452,7 +452,7 @@ class Envelope:
         v = np.clip(np.asarray(v, float), self.v[0], self.v[-1])
         f = np.clip(np.abs(a_y) / self.lateral_limit(v), 0.0, 1.0)
         w = np.sqrt(1.0 - f * f)
-        w_cols = np.sqrt(1.0 - np.clip(self.fraction, 0.0, 1.0) ** 2)[::-1]
+        w_cols = self._w_columns
         i = np.clip(np.searchsorted(self.v, v, side="right") - 1, 0, len(self.v) - 2)
         t = (v - self.v[i]) / (self.v[i + 1] - self.v[i])
         lo = np.array(
@@ -478,7 +478,8 @@ class Envelope:
     def _lookup_one(self, table, v: float, a_y: float) -> float:
         """``_lookup`` at one point, step for step the same float64 arithmetic
         without the array wrapping (the QSS lap's forward-backward pass asks for
-        some 60,000 single points; ``test_envelopes`` checks it bit for bit)."""
+        some 60,000 single points; tests/test_references.py checks it bit for
+        bit)."""
         v = min(max(v, float(self.v[0])), float(self.v[-1]))
         f = min(max(abs(a_y) / float(np.interp(v, self.v, self.a_y_max)), 0.0), 1.0)
         w = math.sqrt(1.0 - f * f)

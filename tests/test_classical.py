@@ -286,17 +286,14 @@ def _skid_factor(path) -> float:
 
 def _in_progress(path) -> bool:
     """Whether the lap's run is still training: its export holds the checkpoint a
-    later chunk resumes from and its ``metrics.csv`` ends before the ``total_steps``
-    of its ``config.json`` (a run stopped for good exports no checkpoint)."""
+    later chunk resumes from (a run stopped for good exports none), and that
+    checkpoint stands before the ``total_steps`` of its ``config.json``."""
     folder = _run_folder(path)
-    if folder is None or not (folder / rundir.CHECKPOINT).exists():
+    meta = None if folder is None else rundir.checkpoint_meta(folder)
+    if meta is None:
         return False
-    rows = (folder / rundir.METRICS).read_text().splitlines()
     budget = json.loads((folder / "config.json").read_text())["total_steps"]
-    if len(rows) < 2:
-        return True
-    header, last = rows[0].split(","), rows[-1].split(",")
-    return float(last[header.index("env_steps")]) < budget
+    return meta["env_steps"] < budget
 
 
 @pytest.mark.parametrize("path", _committed_laps(), ids=_lap_id)
