@@ -1409,6 +1409,46 @@ def campaign_comparison(old: list[dict], new: list[dict]) -> list[str]:
     return lines
 
 
+QSS_MARGIN = 0.06  # issue 22: the best lap within 6 % of the car's QSS standing lap
+
+
+def within_qss_lines(new: list[dict]) -> list[str]:
+    """§5's question, as written before its runs: per car, the median over the
+    complete runs of seeds 0-2 (skid 0) of the best deterministic lap (a run
+    without one infinitely slow, as in finding 1), its ratio to the car's QSS
+    standing lap and whether it is within ``QSS_MARGIN`` of it; final only when all
+    three seeds' runs are complete, provisional before."""
+    lines = [
+        "| car | complete runs | median best det. lap [s] | / QSS | target [s] | "
+        "within 6 % of QSS |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for car, qss in QSS_STANDING.items():
+        done = [
+            r
+            for r in new
+            if r["car"] == car
+            and r["skid_factor"] == 0
+            and r["seed"] in CAMPAIGN_SEEDS
+            and _complete(r)
+        ]
+        target = (1 + QSS_MARGIN) * qss
+        if not done:
+            lines.append(f"| {car} | 0 of 3 | - | - | <= {target:.2f} | - |")
+            continue
+        lap = statistics.median([_lap_or_inf(r) for r in done])
+        ratio = f"{lap / qss:.3f}" if math.isfinite(lap) else "-"
+        shown = f"{lap:.2f}" if math.isfinite(lap) else "none"
+        word = "met" if lap <= target else "missed"
+        final = len(done) == len(CAMPAIGN_SEEDS)
+        word = f"**{word}**" if final else f"*provisionally {word}*"
+        lines.append(
+            f"| {car} | {len(done)} of {len(CAMPAIGN_SEEDS)} | {shown} | {ratio} | "
+            f"<= {target:.2f} | {word} |"
+        )
+    return lines
+
+
 def summarize_campaign2(figure: Path | None = CAMPAIGN2_FIGURE) -> str:
     """RESULTS.md §5: the new campaign's section and the two campaigns side by side."""
     new = campaign_summaries("campaign2")
@@ -1422,7 +1462,14 @@ def summarize_campaign2(figure: Path | None = CAMPAIGN2_FIGURE) -> str:
         return section
     old = campaign_summaries("campaign")
     head = ["### Beside the first campaign (complete runs only)", ""]
-    return "\n".join([*head, *campaign_comparison(old, new), "", section])
+    question = [
+        "### Within 6 % of each car's QSS lap? (complete runs of seeds 0-2)",
+        "",
+        *within_qss_lines(new),
+    ]
+    return "\n".join(
+        [*head, *campaign_comparison(old, new), "", *question, "", section]
+    )
 
 
 # ------------------------------------------------------------------------------------

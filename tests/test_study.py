@@ -753,3 +753,33 @@ def test_best_lap_and_best_median_follow_trainings_own_rules(study):
     assert math.isnan(study.best_by(evals, 1, study.MEDIAN_KEY))  # none up to step 1
     assert study.best_by(evals, 2) == 90.0
     assert study.best_eval_by(evals, None) is None
+
+
+def test_the_six_percent_question_uses_complete_runs_and_counts_no_lap_as_slow(
+    study,
+):
+    def run(car, seed, lap, steps=100, skid=0.0):
+        return dict(
+            car=car, seed=seed, best_lap=lap, env_steps=steps, budget=100,
+            skid_factor=skid,
+        )  # fmt: skip
+
+    new = [
+        # active: 3 complete seeds, median 78.0 s; 1.06 x 73.75 = 78.175 s: met, final
+        run("active", 0, 78.0),
+        run("active", 1, 77.0),
+        run("active", 2, 90.0),
+        run("active", 0, 60.0, skid=0.3),  # another tyre: not counted
+        # passive: two complete, one without a lap (infinitely slow): median of
+        # (80.0, inf) is inf, so missed, and provisional (seed 2 still training)
+        run("passive", 0, 80.0),
+        run("passive", 1, math.nan),
+        run("passive", 2, 70.0, steps=50),
+    ]
+    lines = study.within_qss_lines(new)
+    assert lines[2] == "| active | 3 of 3 | 78.00 | 1.058 | <= 78.17 | **met** |"
+    assert (
+        lines[3]
+        == "| passive | 2 of 3 | none | - | <= 79.51 | *provisionally missed* |"
+    )
+    assert lines[4] == "| fixed_split | 0 of 3 | - | - | <= 78.84 | - |"
