@@ -85,7 +85,8 @@ def evaluation_summary(laps, n_det, offsets, std, saturated, names) -> dict:
       reason); ``lap_time_median`` (:func:`median_lap`: what "best" ranks),
       ``finish_rate`` and ``lap_spread`` (slowest minus fastest finished lap);
     * ``sampled_laps``, ``lap_time_sampled`` (their median), ``sampled_finish_rate``
-      and ``sampled_gap`` (``lap_time_sampled / lap_time_median - 1``);
+      and ``sampled_gap`` (``lap_time_sampled / lap_time_median - 1``, NaN unless
+      both are finite);
     * ``eval_std_<name>``: the policy's spread per action component, averaged over
       the unperturbed lap's steps; ``eval_saturated_<name>``: the share of the
       sampled laps' env actions with ``|a| > 0.99``.
@@ -112,8 +113,11 @@ def evaluation_summary(laps, n_det, offsets, std, saturated, names) -> dict:
     summary["sampled_finish_rate"] = (
         sum(lap["finished"] for lap in smp) / len(smp) if smp else math.nan
     )
-    gap = summary["lap_time_sampled"] / summary["lap_time_median"] - 1.0
-    summary["sampled_gap"] = gap if math.isfinite(gap) else math.nan
+    # Defined only where both medians are laps: a deterministic median that is no
+    # lap (inf) under a finite sampled one would read -1, "infinitely faster".
+    sampled, det_median = summary["lap_time_sampled"], summary["lap_time_median"]
+    both = math.isfinite(sampled) and math.isfinite(det_median)
+    summary["sampled_gap"] = sampled / det_median - 1.0 if both else math.nan
     std = np.asarray(std).reshape(-1, len(names))
     sat = np.asarray(saturated).reshape(-1, len(names))
     for j, name in enumerate(names):

@@ -340,6 +340,21 @@ def test_evaluation_summary_by_hand():
     assert s["eval_std_pedal"] == pytest.approx(0.3)
     assert s["eval_saturated_steer"] == 0.75 and s["eval_saturated_pedal"] == 0.25
 
+    # Three of five deterministic laps off the road: their median is no lap (inf),
+    # so the gap to the finite sampled median is undefined, not -1.
+    det_off = [lap(84.0, 3900), lap(None, 900), lap(None, 1200), lap(84.5, 3900)]
+    s = lap_results.evaluation_summary(
+        [*det_off, lap(None, 800), *smp], 5, [0, 1, 2, 3, 4], std, sat, ("a", "b")
+    )
+    assert math.isinf(s["lap_time_median"]) and s["lap_time_sampled"] == 88.2
+    assert math.isnan(s["sampled_gap"])
+    # and the other way round: every sampled lap off the road
+    s = lap_results.evaluation_summary(
+        det + [lap(None, 500)] * 3, 5, [0, 1, 2, 3, 4], std, sat, ("a", "b")
+    )
+    assert s["lap_time_median"] == 85.0 and math.isinf(s["lap_time_sampled"])
+    assert math.isnan(s["sampled_gap"])
+
 
 def test_eval_offsets_start_with_the_unperturbed_lap_and_never_repeat_it():
     d = 1e-3

@@ -75,7 +75,8 @@ def test_the_readme_quotes_campaign2_as_results_md_has_it():
     clause = _campaign2_clause(README.read_text(encoding="utf-8"))
     done = re.search(r"(\d) of its 9 runs complete", clause)
     assert done, f"README: no 'N of its 9 runs complete' in {clause!r}"
-    per_car = re.findall(r"^\| \w+ \| (\d) of 3 \|", section, re.MULTILINE)
+    table = section.split("### Per car")[1].split("###")[0]
+    per_car = re.findall(r"^\| \w+ \| (\d) of 3 \|", table, re.MULTILINE)
     assert len(per_car) == 3 and int(done.group(1)) == sum(map(int, per_car))
     laps = re.findall(r"(\d+\.\d\d) s\b", clause)
     assert laps, clause
