@@ -73,11 +73,14 @@ def test_the_readme_quotes_campaign2_as_results_md_has_it():
     _, rest = results.split("<!-- campaign2:begin -->")
     section, _ = rest.split("<!-- campaign2:end -->")
     clause = _campaign2_clause(README.read_text(encoding="utf-8"))
-    done = re.search(r"(\d) of its 9 runs complete", clause)
+    done = re.search(
+        r"(\d) of its 9 runs complete|all (9) of its runs complete", clause
+    )
     assert done, f"README: no 'N of its 9 runs complete' in {clause!r}"
     table = section.split("### Per car")[1].split("###")[0]
     per_car = re.findall(r"^\| \w+ \| (\d) of 3 \|", table, re.MULTILINE)
-    assert len(per_car) == 3 and int(done.group(1)) == sum(map(int, per_car))
+    count = int(done.group(1) or done.group(2))
+    assert len(per_car) == 3 and count == sum(map(int, per_car))
     laps = re.findall(r"(\d+\.\d\d) s\b", clause)
     assert laps, clause
     for lap in laps:
