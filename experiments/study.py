@@ -1391,22 +1391,25 @@ def campaign_comparison(old: list[dict], new: list[dict]) -> list[str]:
         "| --- | --- | --- | --- |",
     ]
     for car in QSS_STANDING:
-
-        def laps(runs, car=car):
-            return [
-                r["best_lap"]
-                for r in runs
-                if r["car"] == car
-                and r["skid_factor"] == 0
-                and r["seed"] in CAMPAIGN_SEEDS
-                and _complete(r)
-            ]
-
+        old_laps = [r["best_lap"] for r in _complete_seeds(old, car)]
+        new_laps = [r["best_lap"] for r in _complete_seeds(new, car)]
         lines.append(
-            f"| {car} | {_median_range(laps(old))} | {_median_range(laps(new))} | "
+            f"| {car} | {_median_range(old_laps)} | {_median_range(new_laps)} | "
             f"{QSS_STANDING[car]:.2f} |"
         )
     return lines
+
+
+def _complete_seeds(runs: list[dict], car: str) -> list[dict]:
+    """``car``'s complete runs of the campaign seeds 0-2 on the default tyre."""
+    return [
+        r
+        for r in runs
+        if r["car"] == car
+        and r["skid_factor"] == 0
+        and r["seed"] in CAMPAIGN_SEEDS
+        and _complete(r)
+    ]
 
 
 QSS_MARGIN = 0.06  # issue 22: the best lap within 6 % of the car's QSS standing lap
@@ -1424,14 +1427,7 @@ def within_qss_lines(new: list[dict]) -> list[str]:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for car, qss in QSS_STANDING.items():
-        done = [
-            r
-            for r in new
-            if r["car"] == car
-            and r["skid_factor"] == 0
-            and r["seed"] in CAMPAIGN_SEEDS
-            and _complete(r)
-        ]
+        done = _complete_seeds(new, car)
         target = (1 + QSS_MARGIN) * qss
         if not done:
             lines.append(f"| {car} | 0 of 3 | - | - | <= {target:.2f} | - |")

@@ -585,14 +585,17 @@ def test_long_runs_continue_campaign2_seed_0_of_two_cars(study, tmp_path, monkey
     ).exists()
 
 
-def test_the_two_campaigns_side_by_side_by_hand(study):
-    """Complete runs of seeds 0-2 at skid 0 only: median [min, max] (count) per car."""
+def _campaign_run(car, seed, lap, steps=100, skid=0.0):
+    """A made-up campaign summary row (budget 100 env steps)."""
+    return dict(
+        car=car, seed=seed, best_lap=lap, env_steps=steps, budget=100,
+        skid_factor=skid,
+    )  # fmt: skip
 
-    def run(car, seed, lap, steps=100, skid=0.0):
-        return dict(
-            car=car, seed=seed, best_lap=lap, env_steps=steps, budget=100,
-            skid_factor=skid,
-        )  # fmt: skip
+
+def test_the_two_campaigns_side_by_side_by_hand(study):
+    run = _campaign_run
+    """Complete runs of seeds 0-2 at skid 0 only: median [min, max] (count) per car."""
 
     old = [
         run("active", 0, 91.0),
@@ -758,12 +761,7 @@ def test_best_lap_and_best_median_follow_trainings_own_rules(study):
 def test_the_six_percent_question_uses_complete_runs_and_counts_no_lap_as_slow(
     study,
 ):
-    def run(car, seed, lap, steps=100, skid=0.0):
-        return dict(
-            car=car, seed=seed, best_lap=lap, env_steps=steps, budget=100,
-            skid_factor=skid,
-        )  # fmt: skip
-
+    run = _campaign_run
     new = [
         # active: 3 complete seeds, median 78.0 s; 1.06 x 73.75 = 78.175 s: met, final
         run("active", 0, 78.0),
