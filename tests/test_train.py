@@ -52,14 +52,21 @@ def test_tiny_run_learns_to_drive(oval, tmp_path):
     assert list((tmp_path / "tb").iterdir())
 
 
+# gSDE (noise resampled every 4 steps) with normalised observations. The resume and
+# the stagger tests share it, and the tiny preset's shapes, so that the stagger test
+# finds their training program compiled (total_steps, eval_every, checkpoint_every
+# and stagger_steps are not part of that program).
+_OBS_NORM_GSDE = {"normalize_obs": True, "use_sde": True, "sde_sample_freq": 4}
+
+
 @pytest.mark.parametrize(
     "options",
     [
         {},
         {"policy_dist": "tanh_gaussian", "normalize_obs": True},
-        {"use_sde": True, "sde_sample_freq": 4},
+        _OBS_NORM_GSDE,
     ],
-    ids=["sb3", "tanh_obs_norm", "gsde"],
+    ids=["sb3", "tanh_obs_norm", "obs_norm_gsde"],
 )
 def test_resume_continues_bit_for_bit(oval, tmp_path, options):
     config = tiny(
@@ -93,24 +100,24 @@ def test_resume_continues_bit_for_bit(oval, tmp_path, options):
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"normalize_obs": True, "use_sde": True}],
+    [{}, _OBS_NORM_GSDE],
     ids=["sb3", "obs_norm_gsde"],
 )
 def test_the_stagger_holds_each_env_for_its_offset_and_learns_nothing(oval, options):
     """The stagger runs through the training program: env i moves for the whole
-    stagger (2 calls of 8 steps) less its own offset, and nothing else changes."""
-    config = tiny(oval, rollout_steps=8, stagger_steps=12, num_envs=16, **options)
+    stagger (2 calls of 16 steps) less its own offset, and nothing else changes."""
+    config = tiny(oval, stagger_steps=24, **options)  # 8 envs, 16 steps per call
     trainer = train.Trainer(config)
-    assert ppo.stagger_calls(config) == 2  # 12 steps in whole calls of 8: 16 steps
+    assert ppo.stagger_calls(config) == 2  # 24 steps in whole calls of 16: 32 steps
     before, start = trainer._init(jax.random.PRNGKey(3))
     offsets = np.asarray(start.hold)
-    assert offsets.min() >= 0 and offsets.max() <= 11 and len(set(offsets)) > 3
+    assert offsets.min() >= 0 and offsets.max() <= 23 and len(set(offsets)) > 3
     after = trainer.init(3)
     episode = after.env_state.info["episode_metrics"]
-    # (16 steps of the tiny oval from standing: no episode ends, so the episode
-    # length counts every step an env moved)
+    # (32 steps, 1.6 s, of the tiny oval from standing: no episode ends, so the
+    # episode length counts every step an env moved)
     assert not np.any(np.asarray(after.env_state.info["episode_done"]))
-    np.testing.assert_array_equal(np.asarray(episode["length"]), 16 - offsets)
+    np.testing.assert_array_equal(np.asarray(episode["length"]), 32 - offsets)
     for name in ("params", "opt_state", "obs_stats", "env_steps", "iteration"):
         for x, y in zip(
             jax.tree_util.tree_leaves(getattr(before, name)),
@@ -311,7 +318,10 @@ def test_programs_compiled_together_are_not_compiled_again(oval, tmp_path, caplo
     of those three programs."""
     import logging
 
-    config = tiny(oval, num_envs=8, rollout_steps=8, minibatch_size=32)
+    # (The tiny preset's shapes: its programs may already be in the session's
+    # persistent cache, which makes compile_programs quick but changes nothing here:
+    # what is checked is that the run's calls reuse them in memory.)
+    config = tiny(oval)
     trainer = train.Trainer(config)
     times = trainer.compile_programs()
     assert set(times) == {"init", "iteration", "evaluation", "wall_s"}

@@ -131,9 +131,10 @@ def test_reset_where_done_equals_a_whole_batch_reset():
         return st.pipeline_state, st.obs
 
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    current = reset(jax.random.split(jax.random.PRNGKey(2), n))
+    jreset = jax.jit(reset)  # one program for both (eagerly, one per operation)
+    current = jreset(jax.random.split(jax.random.PRNGKey(2), n))
     fn = jax.jit(lambda done: W.reset_where_done(reset, done, keys, current, k))
-    whole = jax.jit(reset)(keys)
+    whole = jreset(keys)
     rng = np.random.default_rng(0)
     for count in (0, 1, k, k + 1, n):
         done = np.zeros(n, bool)
