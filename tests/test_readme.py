@@ -93,3 +93,49 @@ def test_the_readme_quotes_campaign2_as_results_md_has_it():
     ratios = {f"{float(lap) / q:.3f}" for lap in laps for q in qss}
     for ratio in re.findall(r"(\d\.\d{3}) x", clause):
         assert ratio in ratios, f"README's {ratio} x is no quoted lap over a QSS lap"
+
+
+def _section(text: str, heading: str) -> str:
+    """The lines of ``text`` under ``heading`` up to the next heading of any level."""
+    _, rest = text.split(heading + "\n", 1)
+    return re.split(r"^#+ ", rest, maxsplit=1, flags=re.MULTILINE)[0]
+
+
+def test_the_readme_results_table_is_results_mds():
+    """Each row of the README's results table against RESULTS.md: the median and
+    range of both campaigns (§5's table beside the first campaign), the QSS and the
+    classical controller's laps (§2), and the ratio recomputed from them."""
+    results = (ROOT / "experiments" / "RESULTS.md").read_text(encoding="utf-8")
+    beside = _section(results, "### Beside the first campaign (complete runs only)")
+    campaigns = {
+        car: (first, again, qss)
+        for car, first, again, qss in re.findall(
+            r"^\| (\w+) \| (\d+\.\d\d \[[\d., ]+\]) \(3\) \| (\d+\.\d\d \[[\d., ]+\]) "
+            r"\(3\) \| (\d+\.\d\d) \|$",
+            beside,
+            re.MULTILINE,
+        )
+    }
+    assert sorted(campaigns) == ["active", "fixed_split", "passive"], beside
+    headings = {"active": "active 4WD", "fixed_split": "fixed-split 4WD"}
+    readme = _section(README.read_text(encoding="utf-8"), "## Results")
+    rows = re.findall(r"^\| (active|passive|fixed split) \|(.*)\|$", readme, re.M)
+    assert len(rows) == 3, readme[:2000]
+
+    def as_readme(
+        cell: str,
+    ) -> str:  # "85.05 [82.23, 92.25]" -> "85.05 s (82.23-92.25)"
+        median, low, high = re.findall(r"\d+\.\d\d", cell)
+        return f"{median} s ({low}-{high})"
+
+    for name, rest in rows:
+        car = name.replace(" ", "_")
+        first, again, qss = campaigns[car]
+        refs = _section(results, "### " + headings.get(car, "passive 4WD"))
+        controller = re.search(
+            r"\| classical controller, standing-start lap \| (\d+\.\d\d) s \|", refs
+        ).group(1)
+        assert re.search(rf"\| QSS standing-start lap \| {qss} s \|", refs)
+        ratio = f"{float(again.split()[0]) / float(qss):.3f}"
+        expected = [as_readme(again), ratio, f"{qss} s", f"{controller} s"]
+        assert [c.strip() for c in rest.split("|")] == [*expected, as_readme(first)]
