@@ -232,13 +232,14 @@ class _Trim:
             *[(-3.0, 3.0) if car.engine else (0.0, 0.0)] * 2,  # LSD transfers
         ]
         self._cache = (None, None)
+        self.gears_at: dict[float, list[int]] = {}  # `_gears`, per speed
 
     def evaluate(self, x, v, gear):
         key = (tuple(np.round(x, 15)), v, gear)
         if self._cache[0] != key:
-            with jax.enable_x64(True):
+            with jax.enable_x64(True):  # numpy arguments: jit converts them itself
                 val, jac = self._fn(
-                    jnp.asarray(x, jnp.float64), jnp.float64(v), jnp.int32(gear)
+                    np.asarray(x, np.float64), np.float64(v), np.int32(gear)
                 )
             self._cache = (key, (np.asarray(val), np.asarray(jac)))
         return self._cache[1]
@@ -347,6 +348,13 @@ def _gears(trim: _Trim, v: float) -> list[int]:
     """
     if not trim.kind.engine:
         return [0]
+    if v not in trim.gears_at:  # each trim of a row asks again at the row's speed
+        trim.gears_at[v] = _gears_held(trim, v)
+    return list(trim.gears_at[v])
+
+
+def _gears_held(trim: _Trim, v: float) -> list[int]:
+    """`_gears` of a car with an engine, computed (eagerly: a few small programs)."""
     train = trim.params.powertrain
     n = int(train.gearbox.ratios.shape[0])
     omega = v / float(np.mean(trim.params.wheel_radius))
