@@ -112,6 +112,7 @@ def test_the_stagger_holds_each_env_for_its_offset_and_learns_nothing(oval, opti
     before, start = trainer._init(jax.random.PRNGKey(3))
     offsets = np.asarray(start.hold)
     assert offsets.min() >= 0 and offsets.max() <= 23 and len(set(offsets)) > 3
+    assert offsets.max() >= config.rollout_steps  # a hold that spans the first call
     after = trainer.init(3)
     episode = after.env_state.info["episode_metrics"]
     # (32 steps, 1.6 s, of the tiny oval from standing: no episode ends, so the
