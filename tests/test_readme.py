@@ -117,21 +117,24 @@ def test_the_readme_results_table_is_results_mds():
         )
     }
     assert sorted(campaigns) == ["active", "fixed_split", "passive"], beside
-    headings = {"active": "active 4WD", "fixed_split": "fixed-split 4WD"}
+    headings = {
+        "active": "active 4WD",
+        "passive": "passive 4WD",
+        "fixed_split": "fixed-split 4WD",
+    }
     readme = _section(README.read_text(encoding="utf-8"), "## Results")
     rows = re.findall(r"^\| (active|passive|fixed split) \|(.*)\|$", readme, re.M)
     assert len(rows) == 3, readme[:2000]
 
-    def as_readme(
-        cell: str,
-    ) -> str:  # "85.05 [82.23, 92.25]" -> "85.05 s (82.23-92.25)"
+    def as_readme(cell: str) -> str:
+        """RESULTS.md's "85.05 [82.23, 92.25]" as the README writes it."""
         median, low, high = re.findall(r"\d+\.\d\d", cell)
         return f"{median} s ({low}-{high})"
 
     for name, rest in rows:
         car = name.replace(" ", "_")
         first, again, qss = campaigns[car]
-        refs = _section(results, "### " + headings.get(car, "passive 4WD"))
+        refs = _section(results, "### " + headings[car])
         controller = re.search(
             r"\| classical controller, standing-start lap \| (\d+\.\d\d) s \|", refs
         ).group(1)
