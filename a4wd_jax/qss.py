@@ -11,7 +11,8 @@ It is a reference, not a strict bound: it ignores transients, yaw dynamics, gear
 shifts' torque cuts and the steering rate.
 
 **Laps against the envelope.** `quasi_steady` keeps a lap's samples near a steady
-state (small jerk, yaw, wheel and body-slip accelerations), `envelope_scale` says how
+state (small jerk, yaw, wheel and body-slip accelerations, little energy handed from
+the spinning wheels to the road: `driveline_release`), `envelope_scale` says how
 far inside (< 1) or outside (> 1) the envelope each lies, `lap_outside_envelope`
 lists the quasi-steady samples beyond it.
 """
@@ -20,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from a4wd_jax import raceline, track
+from a4wd_jax import cars, raceline, track
+from a4wd_jax import powertrain as pt
 from a4wd_jax.envelopes import Envelope, envelope
 
 
@@ -177,6 +179,10 @@ JERK_QUASI_STEADY = 10.0  # [m/s^3] a sample is quasi-steady below this jerk
 YAW_ACCEL_QUASI_STEADY = 1.0  # [rad/s^2]
 WHEEL_ACCEL_QUASI_STEADY = 2.0  # [m/s^2] rim acceleration less the body's
 SIDESLIP_QUASI_STEADY = 2.0  # [m/s^2] speed times the body slip's rate
+# [-] the driveline's release (`driveline_release`) as a share of the sample's own
+# acceleration: 1 % moves a sample near the boundary by about 1 % of the envelope, a
+# third of `lap_outside_envelope`'s tolerance.
+RELEASE_QUASI_STEADY = 0.01
 V_MIN_CHECK = 5.0  # [m/s] slower samples are not checked (slip regularisation)
 
 
@@ -227,12 +233,55 @@ def _rate(x, t) -> np.ndarray:
     return np.where(np.abs(back) > np.abs(fwd), back, fwd)
 
 
+def effective_wheel_inertia(params, gear=None) -> np.ndarray:
+    """[kg m^2] each wheel's inertia as its spin step sees it (`a4wd_jax.dynamics`):
+    the wheel's own, and with an engine divided by the gear's efficiency plus the
+    gear's inertia reflected through the overall ratio and shared by the four wheels
+    (TORCS). ``gear``: [T] 0-based gear index (engine cars only); returns [T, 4]
+    with an engine, else (4,)."""
+    wheel = np.asarray(params.wheel_inertia, float)
+    train = params.powertrain
+    if not isinstance(train, pt.EngineDrivetrain):
+        return wheel
+    g = np.asarray(gear, np.int64)
+    box = train.gearbox
+    ratio = np.asarray(box.ratios, float)[g] * float(box.final_drive)
+    shared = np.asarray(box.inertia, float)[g] * ratio * ratio / 4.0
+    return wheel / np.asarray(box.efficiency, float)[g][:, None] + shared[:, None]
+
+
+def driveline_release(params, telemetry: dict) -> np.ndarray:
+    """[T] m/s^2 the path acceleration the wheels and the driveline hand to the road
+    in each telemetry step (the step ending at the sample, as ``ax, ay`` are) by
+    spinning slower than the trim's constant slip: ``sum_i J_i (omega_i dv/dt / v -
+    d omega_i/dt) / (R_i m)``, ``J_i`` from :func:`effective_wheel_inertia`. The
+    envelope's trim accelerates every wheel with the body; a wheel that falls
+    behind returns its rotational energy, so its tyre pushes by ``J_i d omega / R_i``
+    more than the torque alone would (0 at the first sample)."""
+    t = np.asarray(telemetry["time"], float)
+    v = np.hypot(np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float))
+    omega = np.asarray(telemetry["wheel_omega"], float)
+    gear = None
+    if "gear" in telemetry:  # as the env logs it, 1 = first gear
+        gear = np.rint(np.asarray(telemetry["gear"], float)).astype(np.int64) - 1
+    inertia = np.broadcast_to(effective_wheel_inertia(params, gear), omega.shape)
+    dt = np.diff(t)
+    v_mid, omega_mid = 0.5 * (v[1:] + v[:-1]), 0.5 * (omega[1:] + omega[:-1])
+    steady = omega_mid * (np.diff(v) / dt / np.maximum(v_mid, 1e-6))[:, None]
+    behind = steady - np.diff(omega, axis=0) / dt[:, None]  # [T-1, 4] rad/s^2
+    radius = np.asarray(params.wheel_radius, float)
+    release = np.sum(inertia[1:] * behind / radius, axis=1) / float(params.mass)
+    return np.concatenate([[0.0], release])
+
+
 def quasi_steady(
     telemetry: dict,
     jerk: float = JERK_QUASI_STEADY,
     yaw_accel: float = YAW_ACCEL_QUASI_STEADY,
     wheel_accel: float = WHEEL_ACCEL_QUASI_STEADY,
     sideslip: float = SIDESLIP_QUASI_STEADY,
+    params=None,
+    release: float = RELEASE_QUASI_STEADY,
 ) -> np.ndarray:
     """[T] bool: the samples where the trim's conditions nearly hold.
 
@@ -250,7 +299,15 @@ def quasi_steady(
       sideslip``: the trim's path turns with the body (``a_n = v r``); at a spin's
       onset the body yaws faster than the path and ``v d beta/dt`` is the part of
       ``a_n`` that the yaw rate does not explain (13.8 m/s^2 in the sample that
-      first failed the check, while its yaw acceleration stayed below 1 rad/s^2).
+      first failed the check, while its yaw acceleration stayed below 1 rad/s^2);
+    * given the car's ``params`` and ``wheel_omega`` in the telemetry, the
+      driveline's release (:func:`driveline_release`) below ``release`` of the
+      sample's own acceleration ``hypot(a_t, a_n)``. The rim check above takes the
+      larger of each rate's two differences on its own, so a wheel that falls
+      behind in the step a sample's acceleration belongs to can pass it: the
+      passive long run's best lap of 2026-12-24 has two wheels losing 11 and 8
+      rad/s^2 on the body in one step at 57.3 m/s, a release of 0.075 m/s^2 that
+      put its a_t 3.9 % beyond the envelope (1.7 % without the release).
     """
     t = np.asarray(telemetry["time"], float)
     if t.size < 3:
@@ -269,15 +326,25 @@ def quasi_steady(
         rim = _rate(telemetry["wheel_speed"], t)  # [T, 4] m/s^2
         body = _rate(speed, t)
         ok &= np.max(np.abs(rim - body[:, None]), axis=1) < wheel_accel
+    if params is not None and "wheel_omega" in telemetry:
+        ok &= np.abs(driveline_release(params, telemetry)) < release * np.hypot(
+            a_t, a_n
+        )
     ok[[0, -1]] = False
     return ok & (speed >= V_MIN_CHECK)
 
 
 def lap_outside_envelope(
-    env: Envelope, telemetry: dict, tolerance: float = 0.03, near: float = 0.9
+    env: Envelope,
+    telemetry: dict,
+    tolerance: float = 0.03,
+    near: float = 0.9,
+    params=None,
 ) -> dict:
     """The second validation of an envelope (issue 12): a lap's quasi-steady samples
-    (:func:`quasi_steady`) against the car's envelope (:func:`envelope_scale`).
+    (:func:`quasi_steady`, with the driveline's release of the car ``params``,
+    default ``cars.make(env.car)``: only its inertias, wheel radii and mass are
+    used) against the car's envelope (:func:`envelope_scale`).
 
     Returns:
       dict: ``checked`` (quasi-steady samples below the top speed), ``outside``
@@ -285,7 +352,8 @@ def lap_outside_envelope(
       envelope or beyond: where a lap tests the envelope; a sample far inside it says
       nothing about the limit), ``max_scale`` and its ``speed``.
     """
-    keep = quasi_steady(telemetry)
+    params = cars.make(env.car) if params is None else params
+    keep = quasi_steady(telemetry, params=params)
     a_t, a_n = path_accelerations(telemetry)
     speed = np.hypot(
         np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float)

@@ -231,6 +231,51 @@ def test_quasi_steady_keeps_steady_samples_and_drops_transients():
     assert keep[1:19].all() and not keep[20:-1].any()
 
 
+def test_effective_wheel_inertia_is_the_spin_steps():
+    # By hand from the car's figures (cars.py): passive in 4th gear, front wheel
+    # 1.3469 / 0.983 + 0.0064 (1.54 x 3.25)^2 / 4 = 1.370193 + 0.040080, the rear
+    # 1.2954 / 0.983 + 0.040080 = 1.317803 + 0.040080; the motor cars' wheels carry
+    # their own inertia.
+    passive = qss.effective_wheel_inertia(cars.make("passive"), np.array([3, 0]))
+    assert passive[0] == pytest.approx([1.410273, 1.410273, 1.357883, 1.357883])
+    # 1st gear: 1.3469 / 0.955 + 0.003 (3.5 x 3.25)^2 / 4 = 1.410366 + 0.097043
+    assert passive[1, 0] == pytest.approx(1.507409, rel=1e-6)
+    active = qss.effective_wheel_inertia(cars.make("active"))
+    assert active == pytest.approx([1.3469, 1.3469, 1.2954, 1.2954])
+
+
+def test_a_wheel_falling_behind_in_one_step_is_not_quasi_steady():
+    # The steady lap's wheels roll with the body (omega R = v): nothing released.
+    params = cars.make("active")
+    lap = _steady_lap()
+    radius = np.array([0.3306, 0.3306, 0.3276, 0.3276])
+    lap["wheel_omega"] = lap["wheel_speed"] / radius
+    assert np.abs(qss.driveline_release(params, lap)).max() < 1e-9
+    assert qss.quasi_steady(lap, params=params)[1:-1].all()
+    # Both front wheels dip by 0.05 rad/s at sample 20 and recover: each step's
+    # rim rate is 2 -/+ 0.05 x 0.3306 / 0.05 = 0.33 m/s^2 off the body's, so the rim
+    # check passes. The release in the step into the dip is by hand 2 x 1.3469 x
+    # (0.05 / 0.05) / 0.3306 / 1150 = 7.085e-3 m/s^2, and -7.085e-3 out of it: 0.35 %
+    # of the 2 m/s^2, below the 1 % limit, so the dip is kept.
+    dip = dict(lap, wheel_omega=lap["wheel_omega"].copy())
+    dip["wheel_omega"][20, :2] -= 0.05
+    dip["wheel_speed"] = dip["wheel_omega"] * radius
+    release = qss.driveline_release(params, dip)
+    assert release[20] == pytest.approx(7.085e-3, rel=2e-3)
+    assert release[21] == pytest.approx(-7.085e-3, rel=2e-3)
+    assert np.abs(np.delete(release, [20, 21])).max() < 1e-9
+    assert qss.quasi_steady(dip, params=params)[1:-1].all()
+    # A dip of 0.25 rad/s: rims 1.65 m/s^2 off the body (still under the rim
+    # check's 2), a release of 0.0354 m/s^2 = 1.8 % of the acceleration: both
+    # steps go; without the car's parameters the check cannot see it.
+    dip["wheel_omega"][20, :2] -= 0.20
+    dip["wheel_speed"] = dip["wheel_omega"] * radius
+    assert qss.quasi_steady(dip)[1:-1].all()
+    keep = qss.quasi_steady(dip, params=params)
+    assert not keep[20] and not keep[21]
+    assert keep[1:20].all() and keep[22:-1].all()
+
+
 def test_near_limit_counts_only_samples_that_test_the_envelope():
     # A steady corner at constant speed: a_n = v^2 kappa, chosen as a share of the
     # envelope's own lateral limit at that speed, no a_t (drag ignored: the lap's
@@ -296,13 +341,6 @@ def _in_progress(path) -> bool:
     return meta["env_steps"] < budget
 
 
-# Known, measured and not yet explained (a lap here that leaves the envelope by more,
-# or any other lap outside it, still fails): the passive long run's best lap of
-# 2026-12-24 (81.27 s at 183.5 M) has 1 of its 290 checked samples outside the
-# envelope, by 3.9 % (max_scale 1.039). Open in issue 22's closing note.
-_KNOWN_OUTSIDE = {"long/passive_clipped_gaussian_s0/evaluation/best": (1, 1.040)}
-
-
 @pytest.mark.parametrize("path", _committed_laps(), ids=_lap_id)
 def test_committed_laps_lie_inside_their_cars_envelopes(path):
     """The envelope's second validation on every lap in the repository, against the
@@ -322,9 +360,6 @@ def test_committed_laps_lie_inside_their_cars_envelopes(path):
                 "(python experiments/envelope_figure.py ships it)"
             )
     check = qss.lap_outside_envelope(env, tel)
-    known = _KNOWN_OUTSIDE.get(_lap_id(path))
-    if known and 0 < check["outside"] <= known[0] and check["max_scale"] <= known[1]:
-        pytest.xfail(f"known: {check['outside']} sample(s) outside, {check}")
     assert check["outside"] == 0, check
     # Not vacuous where it matters: every lap of a complete run, and every controller
     # lap, has at least 25 quasi-steady samples (1.25 s) at 90 % of the envelope or
