@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from a4wd_jax import cars, raceline, track
+from a4wd_jax import cars, dynamics, raceline, track
 from a4wd_jax import powertrain as pt
 from a4wd_jax.envelopes import Envelope, envelope
 
@@ -234,15 +234,19 @@ def _rate(x, t) -> np.ndarray:
 
 
 def effective_wheel_inertia(params, gear=None) -> np.ndarray:
-    """[kg m^2] each wheel's inertia as its spin step sees it (`a4wd_jax.dynamics`):
-    the wheel's own, and with an engine divided by the gear's efficiency plus the
-    gear's inertia reflected through the overall ratio and shared by the four wheels
-    (TORCS). ``gear``: [T] 0-based gear index (engine cars only); returns [T, 4]
-    with an engine, else (4,)."""
+    """[kg m^2] each wheel's inertia as the simulator's drive hands it to the spin
+    step (`a4wd_jax.dynamics`): the wheel's own, and with an engine divided by the
+    gear's efficiency plus the gear's inertia reflected through the overall ratio
+    and shared by the four wheels (TORCS). ``gear``: [T] 0-based gear index (engine
+    cars only); returns [T, 4] with an engine, else (4,)."""
     wheel = np.asarray(params.wheel_inertia, float)
     train = params.powertrain
     if not isinstance(train, pt.EngineDrivetrain):
         return wheel
+    if gear is None:
+        raise ValueError(
+            "an engine car's wheel inertia depends on its gear: none given"
+        )
     g = np.asarray(gear, np.int64)
     box = train.gearbox
     ratio = np.asarray(box.ratios, float)[g] * float(box.final_drive)
@@ -250,21 +254,54 @@ def effective_wheel_inertia(params, gear=None) -> np.ndarray:
     return wheel / np.asarray(box.efficiency, float)[g][:, None] + shared[:, None]
 
 
+def spin_inertia(params, telemetry: dict) -> np.ndarray:
+    """[T, 4] kg m^2 what ties each wheel's road force to its spin in the simulator's
+    linearly implicit spin step (`a4wd_jax.dynamics.wheel_spin`): ``R F_t = T_d - T_b
+    - (J + dt R k) d omega / dt``, ``J`` from :func:`effective_wheel_inertia` at the
+    logged gear, ``dt`` the physics step and ``k = (F / s) R / sqrt(v_t^2 +
+    v_reg^2)`` the tyre's secant stiffness in wheel speed (the envelope's trim
+    carries the same term). ``F / s`` is the logged ``hypot(fx, fy)`` over the
+    model's regularised slips rebuilt from the logged ``slip_ratio, slip_angle``
+    (0 where a tyre is exactly unslipped); ``v_t`` is the body speed along the
+    wheel (``cos slip_angle``). Forces and slips are the step's last physics step."""
+    omega = np.asarray(telemetry["wheel_omega"], float)
+    gear = None
+    if "gear" in telemetry:  # as the env logs it, 1 = first gear
+        gear = np.rint(np.asarray(telemetry["gear"], float)).astype(np.int64) - 1
+    inertia = np.broadcast_to(effective_wheel_inertia(params, gear), omega.shape)
+    speed = np.hypot(
+        np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float)
+    )[:, None]
+    alpha = np.asarray(telemetry["slip_angle"], float)
+    v_t = speed * np.cos(alpha)
+    v_reg2 = float(params.slip_speed) ** 2
+    den = np.sqrt(v_t * v_t + v_reg2)
+    kappa = np.asarray(telemetry["slip_ratio"], float) * np.maximum(
+        np.abs(v_t), dynamics.SLIP_RATIO_EPS
+    )
+    kappa = kappa / den
+    sigma_y = np.sin(alpha) * speed / np.sqrt(speed * speed + v_reg2)
+    force = np.hypot(
+        np.asarray(telemetry["fx"], float), np.asarray(telemetry["fy"], float)
+    )
+    slip = np.hypot(kappa, sigma_y)
+    per_slip = np.where(slip > 0.0, force / np.where(slip > 0.0, slip, 1.0), 0.0)
+    radius = np.asarray(params.wheel_radius, float)
+    return inertia + dynamics.DT * radius * radius * per_slip / den
+
+
 def driveline_release(params, telemetry: dict) -> np.ndarray:
     """[T] m/s^2 the path acceleration the wheels and the driveline hand to the road
     in each telemetry step (the step ending at the sample, as ``ax, ay`` are) by
     spinning slower than the trim's constant slip: ``sum_i J_i (omega_i dv/dt / v -
-    d omega_i/dt) / (R_i m)``, ``J_i`` from :func:`effective_wheel_inertia`. The
+    d omega_i/dt) / (R_i m)``, ``J_i`` from :func:`spin_inertia` at the sample. The
     envelope's trim accelerates every wheel with the body; a wheel that falls
     behind returns its rotational energy, so its tyre pushes by ``J_i d omega / R_i``
     more than the torque alone would (0 at the first sample)."""
     t = np.asarray(telemetry["time"], float)
     v = np.hypot(np.asarray(telemetry["vx"], float), np.asarray(telemetry["vy"], float))
     omega = np.asarray(telemetry["wheel_omega"], float)
-    gear = None
-    if "gear" in telemetry:  # as the env logs it, 1 = first gear
-        gear = np.rint(np.asarray(telemetry["gear"], float)).astype(np.int64) - 1
-    inertia = np.broadcast_to(effective_wheel_inertia(params, gear), omega.shape)
+    inertia = spin_inertia(params, telemetry)
     dt = np.diff(t)
     v_mid, omega_mid = 0.5 * (v[1:] + v[:-1]), 0.5 * (omega[1:] + omega[:-1])
     steady = omega_mid * (np.diff(v) / dt / np.maximum(v_mid, 1e-6))[:, None]
@@ -306,8 +343,8 @@ def quasi_steady(
       larger of each rate's two differences on its own, so a wheel that falls
       behind in the step a sample's acceleration belongs to can pass it: the
       passive long run's best lap of 2026-12-24 has two wheels losing 11 and 8
-      rad/s^2 on the body in one step at 57.3 m/s, a release of 0.075 m/s^2 that
-      put its a_t 3.9 % beyond the envelope (1.7 % without the release).
+      rad/s^2 on the body in one step at 57.3 m/s, a release of 0.119 m/s^2 that
+      put its a_t 3.9 % beyond the envelope (0.4 % without the release).
     """
     t = np.asarray(telemetry["time"], float)
     if t.size < 3:
@@ -342,9 +379,11 @@ def lap_outside_envelope(
     params=None,
 ) -> dict:
     """The second validation of an envelope (issue 12): a lap's quasi-steady samples
-    (:func:`quasi_steady`, with the driveline's release of the car ``params``,
-    default ``cars.make(env.car)``: only its inertias, wheel radii and mass are
-    used) against the car's envelope (:func:`envelope_scale`).
+    (:func:`quasi_steady`, with the driveline's release of the car ``params``:
+    only its inertias, gears, wheel radii, slip regularisation and mass are used;
+    the default ``cars.make(env.car)`` is the default figures' car, so pass the
+    parameters of a car built from other figures) against the car's envelope
+    (:func:`envelope_scale`).
 
     Returns:
       dict: ``checked`` (quasi-steady samples below the top speed), ``outside``

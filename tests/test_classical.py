@@ -231,8 +231,8 @@ def test_quasi_steady_keeps_steady_samples_and_drops_transients():
     assert keep[1:19].all() and not keep[20:-1].any()
 
 
-def test_effective_wheel_inertia_is_the_spin_steps():
-    # By hand from the car's figures (cars.py): passive in 4th gear, front wheel
+def test_effective_wheel_inertia_by_hand():
+    # From the car's figures (cars.py): passive in 4th gear, front wheel
     # 1.3469 / 0.983 + 0.0064 (1.54 x 3.25)^2 / 4 = 1.370193 + 0.040080, the rear
     # 1.2954 / 0.983 + 0.040080 = 1.317803 + 0.040080; the motor cars' wheels carry
     # their own inertia.
@@ -242,31 +242,82 @@ def test_effective_wheel_inertia_is_the_spin_steps():
     assert passive[1, 0] == pytest.approx(1.507409, rel=1e-6)
     active = qss.effective_wheel_inertia(cars.make("active"))
     assert active == pytest.approx([1.3469, 1.3469, 1.2954, 1.2954])
+    with pytest.raises(ValueError, match="gear"):
+        qss.effective_wheel_inertia(cars.make("passive"))
+
+
+@pytest.mark.parametrize("car", ["active", "passive"])
+def test_spin_inertia_ties_the_simulators_road_force_to_the_spin(car):
+    """One physics step of the simulator with the wheels spinning 5 % faster than
+    the road at full drive: its tyre force and spin change obey ``R F_t = T_d -
+    J_spin d omega / dt`` with the inertia `qss.spin_inertia` rebuilds from the
+    step's logged channels (for the passive car at its logged gear)."""
+    from a4wd_jax import dynamics
+
+    params = cars.make(car)
+    state = dynamics.init_state(params, speed=30.0)
+    state = state.replace(wheel_omega=state.wheel_omega * 1.05)
+    controls = jnp.array([0.0, 1.0, 1.0, 1.0, 1.0] if car == "active" else [0.0, 1.0])
+    new, info = jax.jit(dynamics.step)(params, state, controls)
+    tel = {k: np.asarray(v, float)[None] for k, v in info.items()}
+    d_omega = np.asarray(new.wheel_omega, float) - np.asarray(state.wheel_omega)
+    radius = np.asarray(params.wheel_radius, float)
+    spin = qss.spin_inertia(params, tel)[0]
+    road = tel["drive_torque"][0] - spin * d_omega / dynamics.DT
+    # float32 state: the wheel's ~95 rad/s carry 1e-5 rad/s, 2e-5 of its change.
+    np.testing.assert_allclose(radius * tel["fx"][0], road, rtol=2e-3)
+    assert np.all(d_omega < -0.1)  # the tyres brake the spinning wheels
+    # Without the spin step's lag (dt R k) the balance misses (by 13-16 % of R F_t
+    # here, past the tyre's peak where its secant stiffness is lowest).
+    bare = qss.effective_wheel_inertia(params, np.rint(tel.get("gear", [1.0])) - 1)
+    miss = tel["drive_torque"][0] - np.reshape(bare, -1) * d_omega / dynamics.DT
+    assert np.all(np.abs(miss - radius * tel["fx"][0]) > 0.1 * radius * tel["fx"][0])
+
+
+def _slipping_lap(slip=0.01, fx=1000.0):
+    """The steady lap with each wheel driving at a slip ratio ``slip`` and a force
+    ``fx`` (N), straight ahead (no slip angle, no lateral force)."""
+    lap = _steady_lap()
+    radius = np.array([0.3306, 0.3306, 0.3276, 0.3276])
+    lap["wheel_omega"] = (1.0 + slip) * lap["vx"][:, None] / radius
+    lap["wheel_speed"] = lap["wheel_omega"] * radius
+    n = lap["time"].size
+    lap.update(
+        slip_ratio=np.full((n, 4), slip),
+        slip_angle=np.zeros((n, 4)),
+        fx=np.full((n, 4), fx),
+        fy=np.zeros((n, 4)),
+    )
+    return lap, radius
 
 
 def test_a_wheel_falling_behind_in_one_step_is_not_quasi_steady():
-    # The steady lap's wheels roll with the body (omega R = v): nothing released.
+    # Every wheel accelerating with the body at constant slip: nothing released.
     params = cars.make("active")
-    lap = _steady_lap()
-    radius = np.array([0.3306, 0.3306, 0.3276, 0.3276])
-    lap["wheel_omega"] = lap["wheel_speed"] / radius
+    lap, radius = _slipping_lap()
     assert np.abs(qss.driveline_release(params, lap)).max() < 1e-9
     assert qss.quasi_steady(lap, params=params)[1:-1].all()
-    # Both front wheels dip by 0.05 rad/s at sample 20 and recover: each step's
-    # rim rate is 2 -/+ 0.05 x 0.3306 / 0.05 = 0.33 m/s^2 off the body's, so the rim
-    # check passes. The release in the step into the dip is by hand 2 x 1.3469 x
-    # (0.05 / 0.05) / 0.3306 / 1150 = 7.085e-3 m/s^2, and -7.085e-3 out of it: 0.35 %
-    # of the 2 m/s^2, below the 1 % limit, so the dip is kept.
+    # Both front wheels dip by 0.05 rad/s at sample 20 (t = 1 s, v = 32 m/s) and
+    # recover: each step's rim rate is 2.02 -/+ 0.05 x 0.3306 / 0.05 = 0.33 m/s^2
+    # off the body's, so the rim check passes. By hand: the spin step's lag
+    # dt R^2 (F / s) / sqrt(v^2 + v_reg^2) = dt R^2 fx / (slip v) (straight ahead
+    # the regularisation cancels) = 0.002 x 0.3306^2 x 1000 / (0.01 x 32.0) = 0.68310
+    # kg m^2, so J = 1.3469 + 0.68310 = 2.03000 per front wheel. Into the dip each
+    # falls behind by 1 rad/s^2 less the trim's own lower rate at the step's mean
+    # omega, 1.01 x 0.025 x 2 / 31.95 / 1.01 = 0.00156: 0.99844 rad/s^2. The release
+    # is 2 x 2.03000 x 0.99844 / 0.3306 / 1150 = 1.06622e-2 m/s^2, 0.53 % of the
+    # 2 m/s^2: kept. Out of it (t = 1.05 s, v = 32.1 m/s, J = 1.3469 + 0.68097):
+    # -2 x 2.02787 x 1.00156 / 0.3306 / 1150 = -1.06843e-2.
     dip = dict(lap, wheel_omega=lap["wheel_omega"].copy())
     dip["wheel_omega"][20, :2] -= 0.05
     dip["wheel_speed"] = dip["wheel_omega"] * radius
     release = qss.driveline_release(params, dip)
-    assert release[20] == pytest.approx(7.085e-3, rel=2e-3)
-    assert release[21] == pytest.approx(-7.085e-3, rel=2e-3)
+    assert release[20] == pytest.approx(1.06622e-2, rel=1e-4)
+    assert release[21] == pytest.approx(-1.06843e-2, rel=1e-4)
     assert np.abs(np.delete(release, [20, 21])).max() < 1e-9
     assert qss.quasi_steady(dip, params=params)[1:-1].all()
     # A dip of 0.25 rad/s: rims 1.65 m/s^2 off the body (still under the rim
-    # check's 2), a release of 0.0354 m/s^2 = 1.8 % of the acceleration: both
+    # check's 2), a release five times larger, 2.7 % of the acceleration: both
     # steps go; without the car's parameters the check cannot see it.
     dip["wheel_omega"][20, :2] -= 0.20
     dip["wheel_speed"] = dip["wheel_omega"] * radius
