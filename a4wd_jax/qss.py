@@ -248,10 +248,13 @@ def effective_wheel_inertia(params, gear=None) -> np.ndarray:
             "an engine car's wheel inertia depends on its gear: none given"
         )
     g = np.asarray(gear, np.int64)
-    box = train.gearbox
-    ratio = np.asarray(box.ratios, float)[g] * float(box.final_drive)
-    shared = np.asarray(box.inertia, float)[g] * ratio * ratio / 4.0
-    return wheel / np.asarray(box.efficiency, float)[g][:, None] + shared[:, None]
+    zero = np.zeros(g.shape, np.float32)
+    state = pt.GearboxState(
+        gear=g.astype(np.int32), shift_timer=zero, engine_omega=zero
+    )
+    shared = np.asarray(pt.driveline_inertia(state, train), float)
+    efficiency = np.asarray(train.gearbox.efficiency, float)[g]
+    return wheel / efficiency[:, None] + shared[:, None]
 
 
 def spin_inertia(params, telemetry: dict) -> np.ndarray:
