@@ -1,8 +1,9 @@
 """The machine a process runs on, as the records of runs and benchmarks name it.
 
 One owner for the facts every measurement carries beside its numbers: the CPU model
-(``/proc/cpuinfo``'s ``model name``, else what :mod:`platform` knows), the platform
-string and the load average. `experiments/bench/run.py`, `experiments/soak.py` and
+(``/proc/cpuinfo``'s ``model name``, else what :mod:`platform` knows) with its family,
+model and widest vector instruction set (`cpu_id`), the platform string and the load
+average. `experiments/bench/run.py`, `experiments/soak.py` and
 `experiments/study.py` record them, so that results of different machines are never
 put in one ratio (docs/benchmarks.md). No JAX import: reading the host costs nothing.
 """
@@ -30,6 +31,49 @@ def cpu_model(cpuinfo: Path = CPUINFO) -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
+def _first_cpu(cpuinfo: Path) -> dict:
+    """The first processor's ``key: value`` lines of ``cpuinfo`` ({} if unreadable)."""
+    out: dict[str, str] = {}
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, sep, value = line.partition(":")
+                key = key.strip()
+                if not sep:
+                    if out:  # the blank line after the first processor
+                        break
+                    continue
+                if key == "processor" and out:
+                    break
+                out.setdefault(key, value.strip())
+    except OSError:
+        return {}
+    return out
+
+
+# The widest vector instruction set a CPU flag names, widest first.
+_VECTOR_ISA = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"))
+
+
+def cpu_id(cpuinfo: Path = CPUINFO) -> str:
+    """What tells two CPUs of one model name apart: family, model and stepping and
+    the widest vector instruction set, e.g. ``"family 26 model 2 stepping 1,
+    AVX-512"`` ("" where ``cpuinfo`` has none of them). Two "AMD EPYC" machines of
+    different generations compile different code, and a chaotic lap can differ
+    between them (docs/study.md)."""
+    info = _first_cpu(cpuinfo)
+    parts = [
+        f"{label} {info[key]}"
+        for key, label in (("cpu family", "family"), ("model", "model"))
+        if info.get(key)
+    ]
+    if info.get("stepping"):
+        parts.append(f"stepping {info['stepping']}")
+    flags = set(info.get("flags", "").split())
+    isa = next((name for flag, name in _VECTOR_ISA if flag in flags), "")
+    return ", ".join(x for x in (" ".join(parts), isa) if x)
+
+
 def load_average() -> list[float]:
     """The 1-, 5- and 15-minute load averages, rounded to 0.01 (NaN where the OS
     has none)."""
@@ -39,10 +83,11 @@ def load_average() -> list[float]:
 
 
 def describe() -> dict:
-    """CPU model, core count and platform string: what names a machine in a
-    benchmark's history."""
+    """CPU model and `cpu_id`, core count and platform string: what names a machine
+    in a benchmark's history."""
     return {
         "cpu": cpu_model(),
+        "cpu_id": cpu_id(),
         "cores": os.cpu_count(),
         "platform": platform.platform(),
     }

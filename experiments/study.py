@@ -382,11 +382,12 @@ def git_commit() -> str:
 
 
 def machine() -> dict:
-    """Where a chunk of training ran: CPU model, the cores this process may use, the
-    load average (1, 5, 15 min) and the XLA flags (one XLA thread per process when
-    two runs share the cores)."""
+    """Where a chunk of training ran: CPU model and `host.cpu_id`, the cores this
+    process may use, the load average (1, 5, 15 min) and the XLA flags (one XLA
+    thread per process when two runs share the cores)."""
     return {
         "cpu": host.cpu_model(),
+        "cpu_id": host.cpu_id(),
         "cores": len(os.sched_getaffinity(0)),
         "cpu_count": os.cpu_count(),
         "load": os.getloadavg(),
@@ -631,7 +632,9 @@ EVAL_CODE = (
 # AVX2), left the road at 1,988 m natively, lapped in 92.91 s under AVX and in
 # 91.81 s under SSE4.2; the summary committed from an earlier machine read 91.83 s.
 # Re-drives pin the ISA that every machine seen so far has, so that a machine with
-# AVX-512 compiles them as an AVX2 one does (verified on AVX2 machines only).
+# AVX-512 compiles them as an AVX2 one does, as far as the ISA goes: an AVX-512 AMD
+# EPYC of another generation (family 26) re-drove a committed active lap (82.26 s)
+# at 82.34 s under the pin (docs/study.md), so summaries record `host.cpu_id`.
 EVAL_XLA_FLAGS = "--xla_cpu_max_isa=AVX2"
 
 
@@ -705,7 +708,10 @@ def policy_lap(export_dir: Path, which: str) -> dict | None:
     where = export_dir.resolve()
     if where.is_relative_to(REPO):  # committed summaries name no machine's paths
         where = where.relative_to(REPO)
-    summary.update(run_dir=str(where), eval_key=key, machine=machine()["cpu"])
+    here = machine()
+    summary.update(
+        run_dir=str(where), eval_key=key, machine=here["cpu"], cpu_id=here["cpu_id"]
+    )
     summary = json_safe(summary)
     (tmp / lap_results.SUMMARY).write_text(
         json.dumps(summary, indent=2, allow_nan=False)
@@ -733,7 +739,8 @@ def lap_analysis(export_dir: Path, which: str = "best") -> dict | None:
 
 
 def chunk_machines(export_dir: Path) -> str:
-    """'AMD EPYC x2, load 1.9-2.6': the CPUs and load averages of a run's chunks."""
+    """'AMD EPYC x2, load 1.9-2.6': the CPUs (with `host.cpu_id` where a chunk
+    recorded it) and load averages of a run's chunks."""
     path = export_dir / "chunks.jsonl"
     if not path.exists():
         return "-"
@@ -743,7 +750,11 @@ def chunk_machines(export_dir: Path) -> str:
             chunks.append(json.loads(line))
         except json.JSONDecodeError:
             continue  # a line torn by a crash: the others still say where it ran
-    cpus = sorted({f"{c.get('cpu', '?')} x{c.get('cores', '?')}" for c in chunks})
+    def cpu(c):
+        gen = f" ({c['cpu_id']})" if c.get("cpu_id") else ""
+        return f"{c.get('cpu', '?')}{gen} x{c.get('cores', '?')}"
+
+    cpus = sorted({cpu(c) for c in chunks})
     loads = [c[k][0] for c in chunks for k in ("load_start", "load_end") if k in c]
     if not cpus:
         return "-"

@@ -167,6 +167,14 @@ def test_history_keeps_each_run_on_its_own_machine():
         "AMD EPYC, 2 cores, Linux-6.1.0-other",
     ]
     assert rows[1][4 + list(run.TARGETS).index("lidar")] == "5.10"
+    # One model name, two generations: not the same machine, and the row says so.
+    zen5 = dict(a, cpu_id="family 26 model 2 stepping 1, AVX-512")
+    assert not run.same_machine(a, zen5)
+    (row,) = run.history_rows([dict(history[0], machine=zen5)])
+    assert row[2] == (
+        "AMD EPYC (family 26 model 2 stepping 1, AVX-512), 2 cores, "
+        "Linux-6.18.44-fc-v3296"
+    )
 
 
 def test_network_flops_agree_with_xlas_own_count():

@@ -126,6 +126,11 @@ def test_median_range_and_machines(tmp_path, study):
         + "\n"
     )
     assert study.chunk_machines(tmp_path) == "X x1, load 0.5-2.2"
+    with open(tmp_path / "chunks.jsonl", "a") as f:  # a chunk that names its CPU's kind
+        f.write(json.dumps({"cpu": "X", "cpu_id": "family 26, AVX-512", "cores": 1}))
+    assert study.chunk_machines(tmp_path) == (
+        "X (family 26, AVX-512) x1, X x1, load 0.5-2.2"
+    )
     assert study.chunk_machines(tmp_path / "none") == "-"
 
 

@@ -627,7 +627,7 @@ def history_rows(history: list[dict]) -> list[list[str]]:
         cells = [
             h["date"],
             h["commit"],
-            f"{m['cpu']}, {m['cores']} cores, {m['platform']}",
+            f"{_cpu_name(m)}, {m['cores']} cores, {m['platform']}",
             str(h.get("protocol", "-")),
         ]
         med = h.get("medians", {})
@@ -636,9 +636,16 @@ def history_rows(history: list[dict]) -> list[list[str]]:
     return rows
 
 
+def _cpu_name(m: dict) -> str:
+    """The CPU model, with `host.cpu_id` where the record has it (runs since
+    2026-12-24)."""
+    return f"{m['cpu']} ({m['cpu_id']})" if m.get("cpu_id") else m["cpu"]
+
+
 def same_machine(a: dict, b: dict) -> bool:
-    """Two runs may be compared only on the same CPU model, core count and platform."""
-    keys = ("cpu", "cores", "platform")
+    """Two runs may be compared only on the same CPU model and generation
+    (`host.cpu_id`), core count and platform."""
+    keys = ("cpu", "cpu_id", "cores", "platform")
     return all(a.get(k) == b.get(k) for k in keys)
 
 
