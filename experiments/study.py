@@ -750,6 +750,7 @@ def chunk_machines(export_dir: Path) -> str:
             chunks.append(json.loads(line))
         except json.JSONDecodeError:
             continue  # a line torn by a crash: the others still say where it ran
+
     def cpu(c):
         gen = f" ({c['cpu_id']})" if c.get("cpu_id") else ""
         return f"{c.get('cpu', '?')}{gen} x{c.get('cores', '?')}"
