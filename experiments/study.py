@@ -1609,12 +1609,13 @@ def long_table(runs: list[dict]) -> list[str]:
 
 
 def _lap_diff(lap_a: float, lap_p: float) -> str:
-    """'+3.31 s (passive faster)': the active car's lap minus the passive car's."""
+    """'+3.31 s (passive faster)': the active car's lap minus the passive car's (to
+    the millisecond below 0.01 s, so that the sign the words give shows)."""
     if not (math.isfinite(lap_a) and math.isfinite(lap_p)):
         return "not both lapped"
     d = lap_a - lap_p
     who = "active" if d < 0 else "passive" if d > 0 else "neither"
-    return f"{d:+.2f} s ({who} faster)"
+    return f"{d:+.{3 if abs(d) < 0.01 else 2}f} s ({who} faster)"
 
 
 def _order_line(label: str, best_a: dict, best_p: dict) -> str:

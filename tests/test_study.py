@@ -714,6 +714,10 @@ def test_long_runs_best_lap_by_milestone_and_the_cars_order_by_hand(study, tmp_p
     assert study.long_order_lines([active]) == [
         "The order of the cars: waits for both long runs."
     ]
+    # A near tie keeps its sign visible: 1.1 ms, not "+0.00 s (passive faster)".
+    assert study._lap_diff(81.2710, 81.2699) == "+0.001 s (passive faster)"
+    assert study._lap_diff(81.27, 81.36) == "-0.09 s (active faster)"
+    assert study._lap_diff(81.0, 81.0) == "+0.000 s (neither faster)"
 
 
 def test_the_cars_order_is_final_only_when_both_long_runs_are_complete(study, tmp_path):
