@@ -18,17 +18,10 @@ CPUINFO = Path("/proc/cpuinfo")
 
 
 def cpu_model(cpuinfo: Path = CPUINFO) -> str:
-    """The CPU model: the first ``model name`` line of ``cpuinfo``, else
+    """The CPU model: the first processor's ``model name`` in ``cpuinfo``, else
     :func:`platform.processor` or :func:`platform.machine` (never empty)."""
-    try:
-        with open(cpuinfo) as f:
-            for line in f:
-                key, sep, value = line.partition(":")
-                if sep and key.strip() == "model name" and value.strip():
-                    return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown CPU"
+    name = _first_cpu(cpuinfo).get("model name")
+    return name or platform.processor() or platform.machine() or "unknown CPU"
 
 
 def _first_cpu(cpuinfo: Path) -> dict:
@@ -72,6 +65,14 @@ def cpu_id(cpuinfo: Path = CPUINFO) -> str:
     flags = set(info.get("flags", "").split())
     isa = next((name for flag, name in _VECTOR_ISA if flag in flags), "")
     return ", ".join(x for x in (" ".join(parts), isa) if x)
+
+
+def cpu_label(record: dict) -> str:
+    """A record's CPU as tables print it: ``"AMD EPYC (family 26 ..., AVX-512)"``,
+    the model with its `cpu_id` where the record has one (records since
+    2026-12-24), else the model alone ("?" if none)."""
+    model = record.get("cpu") or "?"
+    return f"{model} ({record['cpu_id']})" if record.get("cpu_id") else model
 
 
 def load_average() -> list[float]:

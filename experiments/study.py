@@ -750,12 +750,7 @@ def chunk_machines(export_dir: Path) -> str:
             chunks.append(json.loads(line))
         except json.JSONDecodeError:
             continue  # a line torn by a crash: the others still say where it ran
-
-    def cpu(c):
-        gen = f" ({c['cpu_id']})" if c.get("cpu_id") else ""
-        return f"{c.get('cpu', '?')}{gen} x{c.get('cores', '?')}"
-
-    cpus = sorted({cpu(c) for c in chunks})
+    cpus = sorted({f"{host.cpu_label(c)} x{c.get('cores', '?')}" for c in chunks})
     loads = [c[k][0] for c in chunks for k in ("load_start", "load_end") if k in c]
     if not cpus:
         return "-"

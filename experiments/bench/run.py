@@ -627,19 +627,13 @@ def history_rows(history: list[dict]) -> list[list[str]]:
         cells = [
             h["date"],
             h["commit"],
-            f"{_cpu_name(m)}, {m['cores']} cores, {m['platform']}",
+            f"{host.cpu_label(m)}, {m['cores']} cores, {m['platform']}",
             str(h.get("protocol", "-")),
         ]
         med = h.get("medians", {})
         cells += [f"{med[k]:.2f}" if k in med else "-" for k in TARGETS]
         rows.append(cells)
     return rows
-
-
-def _cpu_name(m: dict) -> str:
-    """The CPU model, with `host.cpu_id` where the record has it (runs since
-    2026-12-24)."""
-    return f"{m['cpu']} ({m['cpu_id']})" if m.get("cpu_id") else m["cpu"]
 
 
 def same_machine(a: dict, b: dict) -> bool:
